@@ -1,0 +1,663 @@
+"""Frame codecs built once from the DBC, and the E2E-checking receivers that guard them.
+
+The DBC (``configs/hil.dbc``) is the single source of truth. At start-up :func:`load_codecs` reads
+every message this toolkit needs with cantools, checks that its layout is what the fast codec can
+handle (8 bytes, little-endian, byte-aligned 8/16/32-bit fields, alive counter in byte 6, CRC-8 in
+byte 7), and derives one precompiled :class:`struct.Struct` per message. Scale and offset of each
+scaled signal are taken from the DBC. After that nothing parses text: packing is one
+``Struct.pack_into`` plus the CRC, unpacking one ``Struct.unpack_from`` plus the scaling.
+
+API (all physical values in SI: m, Pa, m/s^2, V)::
+
+    codecs = load_codecs()                      # or load_codecs("my.dbc")
+    enc = codecs.encoder_position               # a MessageCodec
+    buf = bytearray(8)                          # preallocate once
+    enc.pack_into(buf, position_m, status, counter)   # writes bytes 0..7, CRC included
+    position_m, status, counter = enc.unpack(data)      # no CRC check here: see FrameGuard
+    msg = enc.new_message()                     # a reusable can.Message with its own bytearray
+    enc.pack_into(msg.data, ...); bus.send(msg)
+
+    codecs.chamber_pressures   .pack_into(buf, p1_pa, p2_pa, status, counter)
+    codecs.accelerometer       .pack_into(buf, acceleration_m_s2, status, counter)
+    codecs.valve_command       .pack_into(buf, voltage_v, enable, encoder_counter_echo, counter)
+    codecs.controller_heartbeat.pack_into(buf, state, fault_code, flags, late_cycles, counter)
+    codecs.bench_heartbeat     (same)
+    codecs.controller_emergency.pack_into(buf, fault_code, state, detail, counter)
+    codecs.bench_emergency     (same)
+    # unpack(data) returns the same values in the same order (counter last).
+
+Receiving side::
+
+    guard = FrameGuard(codecs.encoder_position)           # one per expected ID
+    dispatcher = Dispatcher([guard, FrameGuard(codecs.chamber_pressures), ...])
+    msg = bus.recv(0.0)
+    g = dispatcher.dispatch(msg)     # the FrameGuard that accepted it, or None (counted)
+    if g is guard: position_m, status, counter = enc.unpack(guard.data)
+    guard.counts()  -> {"accepted": ..., "bad_crc": ..., ...}    # for summaries
+
+Encoding rules (see docs/frames.md): a scaled signal is converted as cantools does,
+``raw = round((value - offset) / scale)`` (Python's round, half to even), then saturated to the
+DBC's [minimum, maximum] range intersected with the field's integer range. +-inf saturate; NaN
+raises ValueError (the caller must never send a non-finite value: the controller's watchdog
+catches it first). Integer signals (scale 1, offset 0: status, flags, states, codes) are written
+as given and must fit their field (struct.error otherwise); the counter is taken modulo 256.
+"""
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import can
+
+from hil.e2e import CRC_BYTE, CRC_INIT, CRC_TABLE, CRC_XOR_OUT, COUNTER_BYTE
+from hil.errors import UserInputError
+from hil.paths import DBC_FILE
+
+__all__ = [
+    "SignalSpec", "MessageCodec", "FrameCodecs", "load_codecs", "FrameGuard", "Dispatcher",
+    "REASONS", "ACCEPTED", "WRONG_LENGTH", "BAD_CRC", "REPEATED", "STALE", "LATE", "REMOTE",
+    "FD_FRAME", "EXTENDED_ID", "FRAME_LENGTH",
+]
+
+FRAME_LENGTH = 8
+
+# ---------------------------------------------------------------------------------------------
+# Expected layout. The DBC gives scale, offset, range and frame ID; the byte layout must be this.
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SignalSpec:
+    """One signal as the fast codec expects it.
+
+    Attributes:
+        name: signal name in the DBC.
+        start_bit: DBC start bit (little-endian: bit 0 of the first byte).
+        length: 8, 16 or 32 bits.
+        signed: two's complement if True.
+        scaled: True for a physical value (float in, float out); False for a raw integer.
+    """
+
+    name: str
+    start_bit: int
+    length: int
+    signed: bool
+    scaled: bool
+
+
+_COUNTER = SignalSpec("AliveCounter", 48, 8, False, False)
+_CRC = SignalSpec("CRC", 56, 8, False, False)
+
+_HEARTBEAT = (SignalSpec("State", 0, 8, False, False), SignalSpec("FaultCode", 8, 8, False, False),
+              SignalSpec("Flags", 16, 8, False, False),
+              SignalSpec("LateCycles", 24, 16, False, False))
+_EMERGENCY = (SignalSpec("FaultCode", 0, 8, False, False), SignalSpec("State", 8, 8, False, False),
+              SignalSpec("Detail", 16, 16, False, False))
+
+#: attribute name -> (DBC message name, payload signals in pack/unpack order)
+EXPECTED_MESSAGES: dict[str, tuple[str, tuple[SignalSpec, ...]]] = {
+    "controller_emergency": ("ControllerEmergency", _EMERGENCY),
+    "bench_emergency": ("BenchEmergency", _EMERGENCY),
+    "valve_command": ("ValveCommand", (
+        SignalSpec("Voltage", 0, 16, True, True), SignalSpec("Enable", 16, 8, False, False),
+        SignalSpec("EncoderCounterEcho", 24, 8, False, False))),
+    "encoder_position": ("EncoderPosition", (
+        SignalSpec("Position", 0, 32, True, True), SignalSpec("Status", 32, 8, False, False))),
+    "chamber_pressures": ("ChamberPressures", (
+        SignalSpec("P1", 0, 16, False, True), SignalSpec("P2", 16, 16, False, True),
+        SignalSpec("Status", 32, 8, False, False))),
+    "accelerometer": ("Accelerometer", (
+        SignalSpec("Acceleration", 0, 32, True, True), SignalSpec("Status", 32, 8, False, False))),
+    "controller_heartbeat": ("ControllerHeartbeat", _HEARTBEAT),
+    "bench_heartbeat": ("BenchHeartbeat", _HEARTBEAT),
+}
+
+_FORMAT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
+           (32, False): "I", (32, True): "i"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Codecs
+# ---------------------------------------------------------------------------------------------
+
+
+class _Scaling:
+    """Scale, offset and raw saturation limits of one scaled signal (read from the DBC)."""
+
+    __slots__ = ("scale", "offset", "raw_min", "raw_max")
+
+    def __init__(self, scale: float, offset: float, raw_min: int, raw_max: int):
+        self.scale = scale
+        self.offset = offset
+        self.raw_min = raw_min
+        self.raw_max = raw_max
+
+
+class MessageCodec:
+    """Fast codec of one 8-byte E2E-protected message, derived from its DBC definition.
+
+    Built by :func:`load_codecs`; do not construct directly. Attributes ``name``, ``frame_id``,
+    ``signals`` (payload :class:`SignalSpec` in pack/unpack order), ``periodic`` (cycle time > 0
+    in the DBC) and ``cycle_time_s`` describe the message.
+    """
+
+    def __init__(self, name: str, frame_id: int, signals: tuple[SignalSpec, ...],
+                 scalings: tuple[_Scaling | None, ...], struct_format: str,
+                 cycle_time_s: float | None):
+        self.name = name
+        self.frame_id = frame_id
+        self.signals = signals
+        self.signal_names = tuple(s.name for s in signals)
+        self.length = FRAME_LENGTH
+        self.cycle_time_s = cycle_time_s
+        self.periodic = bool(cycle_time_s)
+        self.struct = struct.Struct(struct_format)
+        self._pack_into = self.struct.pack_into
+        self._unpack_from = self.struct.unpack_from
+        self._scalings = scalings
+        # CRC state after the two identifier bytes (the "data ID" part is constant per message).
+        crc = CRC_TABLE[CRC_INIT ^ (frame_id & 0xFF)]
+        self._crc_seed = CRC_TABLE[crc ^ ((frame_id >> 8) & 0xFF)]
+        # Bind the specialised pack/unpack for this message's shape.
+        kinds = tuple(s.scaled for s in signals)
+        try:
+            pack, unpack = _SHAPES[kinds]
+        except KeyError:  # pragma: no cover - every EXPECTED_MESSAGES shape is in _SHAPES
+            raise AssertionError(f"no fast codec for signal shape {kinds}") from None
+        self.pack_into = pack.__get__(self)
+        self.unpack = unpack.__get__(self)
+        s = [sc for sc in scalings if sc is not None] + [None, None]
+        self._s0, self._s1 = s[0], s[1]
+
+    def __repr__(self) -> str:
+        return f"MessageCodec({self.name}, 0x{self.frame_id:03X}, {', '.join(self.signal_names)})"
+
+    # -- helpers used by the specialised functions ------------------------------------------
+
+    def _seal(self, buf) -> None:
+        table = CRC_TABLE
+        crc = self._crc_seed
+        for i in range(CRC_BYTE):
+            crc = table[crc ^ buf[i]]
+        buf[CRC_BYTE] = crc ^ CRC_XOR_OUT
+
+    def to_raw(self, index: int, value: float) -> int:
+        """Raw integer of scaled payload signal ``index`` for physical ``value`` (saturated)."""
+        sc = self._scalings[index]
+        if sc is None:
+            return int(value)
+        return _to_raw(sc, value)
+
+    def pack(self, *values) -> bytearray:
+        """Like ``pack_into`` into a new 8-byte bytearray (allocates: not for the 1 ms path)."""
+        buf = bytearray(FRAME_LENGTH)
+        self.pack_into(buf, *values)
+        return buf
+
+    def new_message(self) -> can.Message:
+        """A reusable classic-CAN ``can.Message`` with this ID and a zeroed 8-byte bytearray.
+
+        Pack into ``msg.data`` and send it again each cycle; python-can's interfaces copy or
+        serialise the data on ``send``, so reuse is safe.
+        """
+        return can.Message(arbitration_id=self.frame_id, is_extended_id=False,
+                           data=bytearray(FRAME_LENGTH), dlc=FRAME_LENGTH)
+
+    def unpack_dict(self, data) -> dict:
+        """Decoded payload and counter as a dict by DBC signal name (allocates: for tools/tests)."""
+        values = self.unpack(data)
+        out = dict(zip(self.signal_names, values[:-1]))
+        out["AliveCounter"] = values[-1]
+        return out
+
+
+def _to_raw(sc: _Scaling, value: float) -> int:
+    raw = (value - sc.offset) / sc.scale
+    if raw >= sc.raw_max:   # also +inf
+        return sc.raw_max
+    if raw <= sc.raw_min:   # also -inf
+        return sc.raw_min
+    return round(raw)       # NaN raises ValueError here
+
+
+# Specialised pack/unpack per signal shape (tuple of "scaled" flags). Written out by hand so the
+# 1 ms path is one struct call plus a few multiplications, with no loops or temporary lists.
+
+def _pack_f_i(self, buf, value, status, counter):
+    self._pack_into(buf, 0, _to_raw(self._s0, value), status, counter & 0xFF, 0)
+    self._seal(buf)
+
+
+def _unpack_f_i(self, data):
+    raw, status, counter, _crc = self._unpack_from(data)
+    s = self._s0
+    return raw * s.scale + s.offset, status, counter
+
+
+def _pack_ff_i(self, buf, value0, value1, status, counter):
+    self._pack_into(buf, 0, _to_raw(self._s0, value0), _to_raw(self._s1, value1), status,
+                    counter & 0xFF, 0)
+    self._seal(buf)
+
+
+def _unpack_ff_i(self, data):
+    raw0, raw1, status, counter, _crc = self._unpack_from(data)
+    s0 = self._s0
+    s1 = self._s1
+    return raw0 * s0.scale + s0.offset, raw1 * s1.scale + s1.offset, status, counter
+
+
+def _pack_f_ii(self, buf, value, int0, int1, counter):
+    self._pack_into(buf, 0, _to_raw(self._s0, value), int0, int1, counter & 0xFF, 0)
+    self._seal(buf)
+
+
+def _unpack_f_ii(self, data):
+    raw, int0, int1, counter, _crc = self._unpack_from(data)
+    s = self._s0
+    return raw * s.scale + s.offset, int0, int1, counter
+
+
+def _pack_iii(self, buf, int0, int1, int2, counter):
+    self._pack_into(buf, 0, int0, int1, int2, counter & 0xFF, 0)
+    self._seal(buf)
+
+
+def _unpack_iii(self, data):
+    int0, int1, int2, counter, _crc = self._unpack_from(data)
+    return int0, int1, int2, counter
+
+
+def _pack_iiii(self, buf, int0, int1, int2, int3, counter):
+    self._pack_into(buf, 0, int0, int1, int2, int3, counter & 0xFF, 0)
+    self._seal(buf)
+
+
+def _unpack_iiii(self, data):
+    int0, int1, int2, int3, counter, _crc = self._unpack_from(data)
+    return int0, int1, int2, int3, counter
+
+
+_SHAPES = {
+    (True, False): (_pack_f_i, _unpack_f_i),
+    (True, True, False): (_pack_ff_i, _unpack_ff_i),
+    (True, False, False): (_pack_f_ii, _unpack_f_ii),
+    (False, False, False): (_pack_iii, _unpack_iii),
+    (False, False, False, False): (_pack_iiii, _unpack_iiii),
+}
+
+
+class FrameCodecs:
+    """All codecs of the toolkit, by attribute name (see the module docstring) and by frame ID.
+
+    Attributes:
+        dbc_path: the DBC they were built from.
+        by_id: mapping frame ID -> :class:`MessageCodec`.
+        database: the cantools database (for tools and tests; never used in the 1 ms path).
+    """
+
+    controller_emergency: MessageCodec
+    bench_emergency: MessageCodec
+    valve_command: MessageCodec
+    encoder_position: MessageCodec
+    chamber_pressures: MessageCodec
+    accelerometer: MessageCodec
+    controller_heartbeat: MessageCodec
+    bench_heartbeat: MessageCodec
+
+    def __init__(self, dbc_path: Path, codecs: dict[str, MessageCodec], database):
+        self.dbc_path = dbc_path
+        self.database = database
+        self.by_name = dict(codecs)
+        for attr, codec in codecs.items():
+            setattr(self, attr, codec)
+        self.by_id = {c.frame_id: c for c in codecs.values()}
+
+    def __iter__(self):
+        return iter(self.by_name.values())
+
+
+def _raw_limits(sig, spec: SignalSpec, where: str) -> tuple[int, int]:
+    """Raw saturation range: the DBC's [min, max] intersected with the field's integer range."""
+    bits = spec.length
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if spec.signed else (0, (1 << bits) - 1)
+    scale, offset = float(sig.scale), float(sig.offset)
+    if scale <= 0 or not math.isfinite(scale) or not math.isfinite(offset):
+        raise UserInputError(f"{where}: scale must be a positive finite number and offset finite "
+                             f"(got scale {sig.scale}, offset {sig.offset})")
+    if sig.minimum is not None:
+        lo = max(lo, math.ceil((float(sig.minimum) - offset) / scale - 1e-9))
+    if sig.maximum is not None:
+        hi = min(hi, math.floor((float(sig.maximum) - offset) / scale + 1e-9))
+    if lo > hi:
+        raise UserInputError(f"{where}: range [{sig.minimum}, {sig.maximum}] does not fit the "
+                             f"{bits}-bit {'signed' if spec.signed else 'unsigned'} field")
+    return lo, hi
+
+
+def _check_signal(sig, spec: SignalSpec, where: str) -> None:
+    found = (f"start bit {sig.start}, {sig.length} bits, {sig.byte_order}, "
+             f"{'signed' if sig.is_signed else 'unsigned'}")
+    want = (f"start bit {spec.start_bit}, {spec.length} bits, little_endian, "
+            f"{'signed' if spec.signed else 'unsigned'}")
+    if (sig.start != spec.start_bit or sig.length != spec.length
+            or sig.byte_order != "little_endian" or bool(sig.is_signed) != spec.signed
+            or sig.is_float or sig.multiplexer_ids):
+        raise UserInputError(f"{where}: layout is {found}; the fast codec (and firmware_ref/) "
+                             f"needs {want}, integer, not multiplexed")
+    if not spec.scaled and (sig.scale != 1 or sig.offset != 0):
+        raise UserInputError(f"{where}: must be a raw integer (scale 1, offset 0), "
+                             f"got scale {sig.scale}, offset {sig.offset}")
+
+
+def _build_codec(dbc_path: Path, msg, signals: tuple[SignalSpec, ...]) -> MessageCodec:
+    where_msg = f"{dbc_path}: message {msg.name} (0x{msg.frame_id:03X})"
+    if msg.is_extended_frame or msg.frame_id > 0x7FF:
+        raise UserInputError(f"{where_msg}: must use an 11-bit standard identifier")
+    if getattr(msg, "is_fd", False):
+        raise UserInputError(f"{where_msg}: must be a classic CAN frame, not CAN FD")
+    if msg.length != FRAME_LENGTH:
+        raise UserInputError(f"{where_msg}: length is {msg.length} bytes, expected {FRAME_LENGTH}")
+    by_name = {s.name: s for s in msg.signals}
+    wanted = signals + (_COUNTER, _CRC)
+    wanted_names = {s.name for s in wanted}
+    extra = sorted(set(by_name) - wanted_names)
+    if extra:
+        raise UserInputError(f"{where_msg}: unexpected signal(s) {', '.join(extra)}; the fast "
+                             f"codec knows only {', '.join(s.name for s in wanted)}")
+    scalings: list[_Scaling | None] = []
+    fields: dict[int, str] = {}
+    for spec in wanted:
+        where = f"{where_msg}, signal {spec.name}"
+        sig = by_name.get(spec.name)
+        if sig is None:
+            raise UserInputError(f"{where}: missing")
+        _check_signal(sig, spec, where)
+        fields[spec.start_bit // 8] = _FORMAT[(spec.length, spec.signed)]
+        if spec in (_COUNTER, _CRC):
+            continue
+        if spec.scaled:
+            lo, hi = _raw_limits(sig, spec, where)
+            scalings.append(_Scaling(float(sig.scale), float(sig.offset), lo, hi))
+        else:
+            scalings.append(None)
+    assert _COUNTER.start_bit // 8 == COUNTER_BYTE and _CRC.start_bit // 8 == CRC_BYTE
+    fmt = "<"
+    byte = 0
+    for start in sorted(fields):
+        fmt += "x" * (start - byte) + fields[start]
+        byte = start + struct.calcsize("<" + fields[start])
+    fmt += "x" * (FRAME_LENGTH - byte)
+    if struct.calcsize(fmt) != FRAME_LENGTH:  # overlapping fields
+        raise UserInputError(f"{where_msg}: signals overlap or exceed {FRAME_LENGTH} bytes")
+    cycle = msg.cycle_time
+    return MessageCodec(msg.name, msg.frame_id, signals, tuple(scalings), fmt,
+                        cycle / 1000.0 if cycle else None)
+
+
+def load_codecs(dbc_path: str | Path | None = None) -> FrameCodecs:
+    """Read the DBC once and build every fast codec (call at start-up, never in the loop).
+
+    Args:
+        dbc_path: the DBC file; default ``configs/hil.dbc``.
+
+    Raises:
+        UserInputError: the file is missing or not a valid DBC, or a needed message or signal is
+            missing or laid out differently from what the fast codec (and the firmware) does. The
+            message names the DBC file, the message and the signal.
+    """
+    import cantools  # only here: start-up cost, not needed by importers of the guards
+
+    path = Path(dbc_path) if dbc_path is not None else DBC_FILE
+    try:
+        database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise UserInputError(f"{path}: DBC file not found") from None
+    except OSError as exc:
+        raise UserInputError(f"{path}: DBC file cannot be read: {exc}") from None
+    except Exception as exc:  # cantools raises several parse error types
+        raise UserInputError(f"{path}: not a valid DBC file: {exc}") from None
+    codecs = {}
+    for attr, (msg_name, signals) in EXPECTED_MESSAGES.items():
+        try:
+            msg = database.get_message_by_name(msg_name)
+        except KeyError:
+            raise UserInputError(f"{path}: message {msg_name} missing (needed for {attr})") from None
+        codecs[attr] = _build_codec(path, msg, signals)
+    ids: dict[int, str] = {}
+    for codec in codecs.values():
+        if codec.frame_id in ids:
+            raise UserInputError(f"{path}: messages {ids[codec.frame_id]} and {codec.name} share "
+                                 f"frame ID 0x{codec.frame_id:03X}")
+        ids[codec.frame_id] = codec.name
+    return FrameCodecs(path, codecs, database)
+
+
+# ---------------------------------------------------------------------------------------------
+# Receiving side: E2E check per expected ID, and a dispatcher by ID
+# ---------------------------------------------------------------------------------------------
+
+# Classification of one frame (index into the counters). Only ACCEPTED is trusted.
+ACCEPTED = 0
+WRONG_LENGTH = 1   # DLC / data length is not 8
+BAD_CRC = 2        # CRC-8 over ID + bytes 0..6 does not match byte 7
+REPEATED = 3       # same alive counter as the last accepted frame
+STALE = 4          # counter outside the +1..+max_delta window (replay, old frame, restart)
+LATE = 5           # older than max_age_s when checked (optional, needs a timestamp clock)
+REMOTE = 6         # remote transmission request frame
+FD_FRAME = 7       # CAN FD frame (the layout is classic CAN)
+EXTENDED_ID = 8    # right number but a 29-bit identifier: a different frame
+REASONS = ("accepted", "wrong_length", "bad_crc", "repeated", "stale", "late", "remote", "fd",
+           "extended_id")
+
+
+class FrameGuard:
+    """E2E check of one expected frame ID: classifies and counts every frame given to it.
+
+    Rules, in this order (the first that applies decides; see docs/frames.md):
+
+    1. remote frame -> ``remote``; CAN FD frame -> ``fd``; 29-bit ID -> ``extended_id``;
+    2. data length != 8 -> ``wrong_length``;
+    3. CRC-8 mismatch -> ``bad_crc``;
+    4. if ``max_age_s`` is set and ``now - msg.timestamp > max_age_s`` -> ``late``;
+    5. alive counter (only if ``check_sequence``), with ``delta = (counter - last) mod 256``
+       against the last accepted counter:
+
+       - first frame after construction or :meth:`reset`: accepted;
+       - ``delta == 0`` -> ``repeated``;
+       - ``1 <= delta <= max_delta`` -> accepted; ``delta - 1`` frames were lost: ``lost`` grows
+         by that and ``skips`` by one;
+       - otherwise -> ``stale`` (a replayed or old frame, or the sender restarted). The guard
+         keeps its last accepted counter (so a single stray frame does not disturb the stream)
+         and also follows the new sequence: after ``resync_after`` consecutive frames that each
+         are +1 from the previous stale one, the last of them is accepted and the guard is
+         resynchronised on the new sequence (``resyncs`` grows by one).
+
+    Rejected frames never change the accepted state. Counters are plain ints in a preallocated
+    list; :meth:`counts` returns them as a dict.
+
+    Args:
+        codec: the message this guard expects (its ``frame_id`` is the ID).
+        max_delta: largest accepted counter increment (default 15: up to 14 lost frames).
+        resync_after: consecutive in-sequence frames needed to resynchronise (default 3).
+        check_sequence: False for event frames (emergencies): CRC and length only, repeats
+            accepted, since an emergency must never be dropped for its counter.
+        max_age_s: reject frames older than this (s), judged against ``now`` given to
+            :meth:`check`; None (default) disables the check.
+    """
+
+    __slots__ = ("codec", "frame_id", "max_delta", "resync_after", "check_sequence", "max_age_s",
+                 "_counts", "lost", "skips", "resyncs", "data", "timestamp", "counter",
+                 "_synced", "_last", "_candidate", "_run", "_crc_seed")
+
+    def __init__(self, codec: MessageCodec, max_delta: int = 15, resync_after: int = 3,
+                 check_sequence: bool | None = None, max_age_s: float | None = None):
+        if not 1 <= max_delta <= 254:
+            raise ValueError(f"max_delta must be in 1..254, got {max_delta}")
+        if resync_after < 1:
+            raise ValueError(f"resync_after must be >= 1, got {resync_after}")
+        self.codec = codec
+        self.frame_id = codec.frame_id
+        self.max_delta = max_delta
+        self.resync_after = resync_after
+        self.check_sequence = codec.periodic if check_sequence is None else check_sequence
+        self.max_age_s = max_age_s
+        self._crc_seed = codec._crc_seed
+        self._counts = [0] * len(REASONS)
+        self.lost = 0
+        self.skips = 0
+        self.resyncs = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the sequence state (the next valid frame is accepted as the first one).
+
+        The counters are kept; they are cumulative over the guard's life.
+        """
+        self.data = None        # data of the last accepted frame (python-can's bytearray)
+        self.timestamp = None   # its msg.timestamp (s)
+        self.counter = -1       # its alive counter
+        self._synced = False
+        self._last = 0
+        self._candidate = -1
+        self._run = 0
+
+    def check(self, msg: can.Message, now: float | None = None) -> int:
+        """Classify ``msg`` (which must carry this guard's ID), count it, return the reason code.
+
+        On ``ACCEPTED`` the guard's ``data``, ``timestamp`` and ``counter`` hold the frame.
+        """
+        counts = self._counts
+        if msg.is_remote_frame:
+            counts[REMOTE] += 1
+            return REMOTE
+        if msg.is_fd:
+            counts[FD_FRAME] += 1
+            return FD_FRAME
+        if msg.is_extended_id:
+            counts[EXTENDED_ID] += 1
+            return EXTENDED_ID
+        data = msg.data
+        if data is None or len(data) != 8 or msg.dlc != 8:
+            counts[WRONG_LENGTH] += 1
+            return WRONG_LENGTH
+        table = CRC_TABLE
+        crc = self._crc_seed
+        for i in range(7):
+            crc = table[crc ^ data[i]]
+        if data[7] != crc ^ 0xFF:
+            counts[BAD_CRC] += 1
+            return BAD_CRC
+        if self.max_age_s is not None and now is not None and msg.timestamp is not None \
+                and now - msg.timestamp > self.max_age_s:
+            counts[LATE] += 1
+            return LATE
+        counter = data[6]
+        if self.check_sequence and self._synced:
+            delta = (counter - self._last) & 0xFF
+            if delta == 0:
+                counts[REPEATED] += 1
+                return REPEATED
+            if delta > self.max_delta:
+                if self._candidate >= 0 and ((counter - self._candidate) & 0xFF) == 1:
+                    self._run += 1
+                else:
+                    self._run = 1
+                self._candidate = counter
+                if self._run < self.resync_after:
+                    counts[STALE] += 1
+                    return STALE
+                self.resyncs += 1
+            elif delta > 1:
+                self.lost += delta - 1
+                self.skips += 1
+        self._synced = True
+        self._last = counter
+        self._candidate = -1
+        self._run = 0
+        self.data = data
+        self.timestamp = msg.timestamp
+        self.counter = counter
+        counts[ACCEPTED] += 1
+        return ACCEPTED
+
+    @property
+    def accepted(self) -> int:
+        """Number of accepted frames."""
+        return self._counts[ACCEPTED]
+
+    @property
+    def rejected(self) -> int:
+        """Number of rejected frames (all reasons)."""
+        return sum(self._counts) - self._counts[ACCEPTED]
+
+    def counts(self) -> dict[str, int]:
+        """Counters by reason, plus ``lost``, ``skips`` and ``resyncs`` (for summaries)."""
+        out = dict(zip(REASONS, self._counts))
+        out["lost"] = self.lost
+        out["skips"] = self.skips
+        out["resyncs"] = self.resyncs
+        return out
+
+
+class Dispatcher:
+    """Routes received frames by arbitration ID to their :class:`FrameGuard`, counting the rest.
+
+    Error frames and IDs with no guard (``unknown_id``) are counted and ignored. ``dispatch``
+    allocates nothing beyond what python-can already did.
+
+    Args:
+        guards: one :class:`FrameGuard` per expected ID.
+    """
+
+    __slots__ = ("_guards", "guards", "unknown_id", "error_frames", "last_unknown_id")
+
+    def __init__(self, guards: Iterable[FrameGuard]):
+        self.guards: dict[int, FrameGuard] = {}
+        for guard in guards:
+            if guard.frame_id in self.guards:
+                raise ValueError(f"two guards for frame ID 0x{guard.frame_id:03X}")
+            self.guards[guard.frame_id] = guard
+        self._guards = self.guards.get
+        self.unknown_id = 0
+        self.error_frames = 0
+        self.last_unknown_id = -1
+
+    def dispatch(self, msg: can.Message, now: float | None = None) -> FrameGuard | None:
+        """Check ``msg``; return the guard that accepted it, or None if it was rejected/ignored."""
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return None
+        guard = self._guards(msg.arbitration_id)
+        if guard is None:
+            self.unknown_id += 1
+            self.last_unknown_id = msg.arbitration_id
+            return None
+        if guard.check(msg, now) == ACCEPTED:
+            return guard
+        return None
+
+    @property
+    def rejected(self) -> int:
+        """All frames not accepted: unknown IDs, error frames and every guard's rejects."""
+        return self.unknown_id + self.error_frames + sum(g.rejected for g in self.guards.values())
+
+    def counts(self) -> dict:
+        """Nested counters for summaries: per message name, plus ``unknown_id``/``error_frames``."""
+        out: dict = {g.codec.name: g.counts() for g in self.guards.values()}
+        out["unknown_id"] = self.unknown_id
+        out["error_frames"] = self.error_frames
+        return out
+
+    def rejects_by_reason(self) -> dict[str, int]:
+        """Rejected frames summed over all guards by reason (``accepted`` excluded)."""
+        out = {r: 0 for r in REASONS[1:]}
+        for g in self.guards.values():
+            for i, r in enumerate(REASONS[1:], start=1):
+                out[r] += g._counts[i]
+        out["unknown_id"] = self.unknown_id
+        out["error_frames"] = self.error_frames
+        return out

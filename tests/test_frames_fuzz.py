@@ -1,0 +1,69 @@
+"""Fuzz the dispatcher and decoders: random IDs, lengths, payloads and flags.
+
+No exception escapes, every frame is counted exactly once, and a frame is only ever accepted if it
+is a well-formed, CRC-valid classic frame with an expected 11-bit ID.
+"""
+from __future__ import annotations
+
+import can
+from hypothesis import given, settings, strategies as st
+
+from hil import e2e
+from hil.frames import Dispatcher, FrameGuard, load_codecs
+
+CODECS = load_codecs()
+KNOWN_IDS = sorted(CODECS.by_id)
+
+
+@st.composite
+def messages(draw):
+    """Random frames: mostly near the expected IDs, some valid, many corrupted."""
+    kind = draw(st.sampled_from(["random", "known", "valid", "valid_corrupted"]))
+    extended = draw(st.booleans()) if kind == "random" else draw(st.sampled_from([False] * 9 + [True]))
+    if kind == "random":
+        arbitration_id = draw(st.integers(0, 0x1FFFFFFF if extended else 0x7FF))
+    else:
+        arbitration_id = draw(st.sampled_from(KNOWN_IDS))
+    is_fd = draw(st.sampled_from([False] * 9 + [True]))
+    remote = draw(st.sampled_from([False] * 9 + [True]))
+    error = draw(st.sampled_from([False] * 19 + [True]))
+    if kind in ("valid", "valid_corrupted"):
+        data = bytearray(draw(st.binary(min_size=8, max_size=8)))
+        e2e.seal(arbitration_id, data, draw(st.integers(0, 255)))
+        if kind == "valid_corrupted":
+            index = draw(st.integers(0, 7))
+            data[index] ^= 1 << draw(st.integers(0, 7))
+    else:
+        data = bytearray(draw(st.binary(min_size=0, max_size=64 if is_fd else 8)))
+    if remote:
+        return can.Message(arbitration_id=arbitration_id, is_extended_id=extended,
+                           is_remote_frame=True, dlc=draw(st.integers(0, 8)), is_fd=False)
+    return can.Message(arbitration_id=arbitration_id, is_extended_id=extended, data=data,
+                       is_fd=is_fd, is_error_frame=error)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.lists(messages(), min_size=1, max_size=60))
+def test_dispatcher_never_raises_and_counts_every_frame(frames):
+    guards = [FrameGuard(codec) for codec in CODECS]
+    disp = Dispatcher(guards)
+    accepted = 0
+    for msg in frames:
+        guard = disp.dispatch(msg)
+        if guard is not None:
+            accepted += 1
+            # Only a well-formed, CRC-valid classic frame with the guard's ID is ever accepted.
+            assert msg.arbitration_id == guard.frame_id and not msg.is_extended_id
+            assert not (msg.is_fd or msg.is_remote_frame or msg.is_error_frame)
+            assert len(msg.data) == 8 and e2e.crc_ok(msg.arbitration_id, msg.data)
+            values = guard.codec.unpack(guard.data)        # decodes without raising
+            assert values[-1] == msg.data[6]
+        else:
+            bad_length = (not msg.is_error_frame and not msg.is_remote_frame
+                          and not msg.is_fd and msg.arbitration_id in CODECS.by_id
+                          and not msg.is_extended_id and len(msg.data) != 8)
+            if bad_length:
+                assert disp.guards[msg.arbitration_id].counts()["wrong_length"] >= 1
+    total_accepted = sum(g.accepted for g in guards)
+    assert total_accepted == accepted
+    assert total_accepted + disp.rejected == len(frames)
