@@ -1,0 +1,353 @@
+"""The electro-hydraulic bench model of section V (eq. 49-56), and its fixed-step integrator.
+
+State vector ``x = [y, v, p1, p2]`` (m, m/s, Pa, Pa), plus the spool states when a spool dynamic
+is chosen in the parameters: ``[xs]`` (first order) or ``[xs, dxs/dt]`` (second order), where the
+spool position ``xs`` is expressed in volts of equivalent command (``xs = u`` at steady state).
+
+API:
+    ``derivatives(t, x, u, params, external_force=0.0) -> ndarray``: the pure model function
+        (python-control order), for ``scipy.integrate.solve_ivp`` and for analysis.
+    ``Plant(params, x0=None)``: the stepper the bench process calls once per period:
+        ``step(u)`` advances one period ``params.period`` with the valve command ``u`` (V) held
+        (zero-order hold) using ``substeps`` RK4 substeps; after it, the plain-float attributes
+        ``t, y, v, a, p1, p2`` hold the new state (``a`` is the model's acceleration there),
+        ``end_stop_contact`` is -1/0/+1, ``pressure_clamps`` counts clamp events (see below),
+        ``external_force`` (N, along +y) can be set at any time (fault injection: a load step).
+        ``state`` returns a copy of the full state vector; ``reset(x0=None)`` restarts.
+    ``rest_state(params, y=0.0) -> ndarray``: the state at rest at ``y`` with the valve closed.
+    ``hydraulic_natural_frequency(y, params) -> float``: omega_h(y), rad/s (linearised, valve
+        closed): omega_h^2 = beta S^2 / M * (1 / V1(y) + 1 / V2(y)).
+    ``stiffness(params) -> dict``, ``choose_substeps(params) -> int``: the fastest rates of the
+        model and the substep count they impose (the rule is in docs/model.md).
+
+Model (all SI):
+    M dv/dt = S (p1 - p2) - M g - b v - F_dry(v) + F_stop(y, v) + F_ext            (49)
+    F_dry(v) = [F_C + (F_s - F_C) exp(-C1 |v|)] tanh(v / v0)                       (50)
+    V1(y) dp1/dt / beta = Q1 - S v,   V2(y) dp2/dt / beta = S v - Q2               (51)
+    V1 = V_M1 + S (l/2 + y),  V2 = V_M2 + S (l/2 - y)                              (52)
+    u >= 0:  Q1 = k C1* u G(p_P - p1),  Q2 = k C2* u G(p2 - p_T)                   (53-55)
+    u <  0:  Q1 = k C1* u G(p1 - p_T),  Q2 = k C2* u G(p_P - p2)
+with Q2 the flow out of chamber 2 and G(dp) = dp / (dp^2 + dp_lam^2)^(1/4): sign(dp) sqrt(|dp|)
+for |dp| >> dp_lam (the paper's turbulent orifice) and laminar (linear) near dp = 0, so that the
+flow has a finite slope where the paper's sqrt has an infinite one. The paper's friction enters
+eq. (49) as +h2(v); here it opposes the motion (the paper's sign is a typo).
+
+Pressures stay physical: the signed orifice flow pulls each chamber back towards the pressure it is
+connected to, so the exact solution stays inside [p_T, p_P] while the valve is open and the load
+does not overrun; the substep is chosen so that RK4 is stable on the stiffest pressure mode
+(``choose_substeps``). A chamber can still leave that range physically (a closed valve with an
+external force): the stepper then clamps it to [p_T, p_P] after the substep, standing for the
+bench's anti-cavitation check valves and relief valves, and counts it in ``pressure_clamps``, so
+a test can show the clamp never acts in normal operation.
+"""
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from bench_sim.params import BenchParams
+
+__all__ = ["derivatives", "Plant", "rest_state", "hydraulic_natural_frequency", "stiffness",
+           "choose_substeps", "orifice_flow_function"]
+
+_SPOOL_MODE = {"static": 0, "first_order": 1, "second_order": 2}
+
+
+def orifice_flow_function(dp: float, laminar_pressure_drop: float) -> float:
+    """G(dp) = dp / (dp^2 + dp_lam^2)^(1/4), sqrt(Pa): the regularised signed sqrt of eq. (55).
+
+    Args:
+        dp: pressure drop across the orifice, Pa.
+        laminar_pressure_drop: dp_lam, Pa.
+    """
+    return dp / math.sqrt(math.sqrt(dp * dp + laminar_pressure_drop * laminar_pressure_drop))
+
+
+class _Rhs:
+    """The right-hand side with every constant unpacked once, for speed (plain floats)."""
+
+    def __init__(self, p: BenchParams):
+        self.mode = _SPOOL_MODE[p.spool_model]
+        self.S = p.area
+        self.M = p.moving_mass
+        self.inv_M = 1.0 / p.moving_mass
+        self.Mg = p.moving_mass * p.gravity
+        self.beta = p.bulk_modulus
+        self.pP = p.supply_pressure
+        self.pT = p.tank_pressure
+        self.kc1 = p.valve_gain * p.c1_star
+        self.kc2 = p.valve_gain * p.c2_star
+        self.lam2 = p.laminar_pressure_drop ** 2
+        self.v01 = p.v01
+        self.v02 = p.v02
+        # Floor on the volumes: only reached deep inside an end stop, never in the stroke.
+        self.v1_min = 0.05 * p.dead_volume_1
+        self.v2_min = 0.05 * p.dead_volume_2
+        self.Fc = p.coulomb_force
+        self.dF = p.static_force - p.coulomb_force
+        self.C1 = p.stribeck_coefficient
+        self.inv_v0 = 1.0 / p.tanh_velocity
+        self.b = p.viscous
+        self.half = p.half_stroke
+        self.ks = p.end_stop_stiffness
+        self.cs = p.end_stop_damping
+        self.inv_tau = 1.0 / p.spool_time_constant
+        self.wn2 = p.spool_natural_frequency ** 2
+        self.two_zeta_wn = 2.0 * p.spool_damping * p.spool_natural_frequency
+
+    def __call__(self, y, v, p1, p2, s, sd, u, f_ext):
+        """Time derivatives of (y, v, p1, p2, xs, dxs/dt); returns a 6-tuple of floats."""
+        mode = self.mode
+        if mode == 0:
+            x = u
+            ds = 0.0
+            dsd = 0.0
+        elif mode == 1:
+            x = s
+            ds = (u - s) * self.inv_tau
+            dsd = 0.0
+        else:
+            x = s
+            ds = sd
+            dsd = self.wn2 * (u - s) - self.two_zeta_wn * sd
+        lam2 = self.lam2
+        if x >= 0.0:
+            d1 = self.pP - p1
+            d2 = p2 - self.pT
+        else:
+            d1 = p1 - self.pT
+            d2 = self.pP - p2
+        q1 = self.kc1 * x * d1 / math.sqrt(math.sqrt(d1 * d1 + lam2))
+        q2 = self.kc2 * x * d2 / math.sqrt(math.sqrt(d2 * d2 + lam2))
+        S = self.S
+        vol1 = self.v01 + S * y
+        vol2 = self.v02 - S * y
+        if vol1 < self.v1_min:
+            vol1 = self.v1_min
+        if vol2 < self.v2_min:
+            vol2 = self.v2_min
+        sv = S * v
+        dp1 = self.beta * (q1 - sv) / vol1
+        dp2 = self.beta * (sv - q2) / vol2
+        force = (S * (p1 - p2) - self.Mg - self.b * v + f_ext
+                 - (self.Fc + self.dF * math.exp(-self.C1 * abs(v))) * math.tanh(v * self.inv_v0))
+        half = self.half
+        if y > half:
+            stop = -self.ks * (y - half) - self.cs * v
+            if stop < 0.0:
+                force += stop
+        elif y < -half:
+            stop = self.ks * (-half - y) - self.cs * v
+            if stop > 0.0:
+                force += stop
+        return v, force * self.inv_M, dp1, dp2, ds, dsd
+
+
+@lru_cache(maxsize=16)
+def _rhs_for(params: BenchParams) -> _Rhs:
+    return _Rhs(params)
+
+
+def derivatives(t: float, x, u: float, params: BenchParams,
+                external_force: float = 0.0) -> np.ndarray:
+    """dx/dt of the bench model (eq. 49-55), the pure function.
+
+    Args:
+        t: time, s (the model is autonomous; kept for the (t, x, u, params) convention).
+        x: state [y (m), v (m/s), p1 (Pa), p2 (Pa)] plus the spool states if any.
+        u: valve command, V (used as given: saturation is the stepper's job).
+        params: bench parameters.
+        external_force: external load force along +y, N.
+
+    Returns:
+        dx/dt as a float array of the same length as ``x``.
+    """
+    rhs = _rhs_for(params)
+    n = len(x)
+    s = float(x[4]) if n > 4 else 0.0
+    sd = float(x[5]) if n > 5 else 0.0
+    d = rhs(float(x[0]), float(x[1]), float(x[2]), float(x[3]), s, sd, float(u),
+            float(external_force))
+    return np.array(d[:n], dtype=float)
+
+
+def rest_state(params: BenchParams, y: float = 0.0) -> np.ndarray:
+    """The state at rest at position ``y`` (m), valve closed, spool centred.
+
+    The chamber pressures sum to p_P + p_T (a symmetric valve at null) and their difference holds
+    the weight: S (p1 - p2) = M g.
+    """
+    mean = 0.5 * (params.supply_pressure + params.tank_pressure)
+    half_dp = 0.5 * params.moving_mass * params.gravity / params.area
+    x = np.zeros(params.n_states)
+    x[0] = y
+    x[2] = mean + half_dp
+    x[3] = mean - half_dp
+    return x
+
+
+def hydraulic_natural_frequency(y: float, params: BenchParams) -> float:
+    """Linearised hydraulic natural frequency omega_h(y), rad/s, valve closed.
+
+    omega_h^2 = beta S^2 / M * (1/V1(y) + 1/V2(y)): the oil columns of both chambers as springs
+    in parallel on the moving mass. Lowest near mid stroke, highest at the ends.
+
+    Args:
+        y: rod position, m (inside the stroke).
+        params: bench parameters.
+    """
+    vol1, vol2 = params.chamber_volumes(y)
+    return math.sqrt(params.bulk_modulus * params.area ** 2 / params.moving_mass
+                     * (1.0 / vol1 + 1.0 / vol2))
+
+
+def stiffness(params: BenchParams) -> dict:
+    """The fastest rates of the model, 1/s (or rad/s for oscillatory modes).
+
+    Returns:
+        A dict with ``oscillatory`` (rad/s: the hydraulic mode at the worst end, stiffened by the
+        end stop when in contact; and the second-order spool) and ``real`` (1/s: the laminar
+        orifice around dp = 0 at full opening in the smallest volume, the dry-friction slope at
+        v = 0, the end-stop damping, the first-order spool), each with its parts.
+    """
+    p = params
+    half = p.half_stroke
+    w_h = max(hydraulic_natural_frequency(-half, p), hydraulic_natural_frequency(half, p))
+    w_stop = math.sqrt(w_h ** 2 + p.end_stop_stiffness / p.moving_mass)
+    osc = {"hydraulic_end_of_stroke": w_h, "hydraulic_in_end_stop": w_stop}
+    if p.spool_model == "second_order":
+        osc["spool"] = p.spool_natural_frequency
+    v_min = min(p.dead_volume_1, p.dead_volume_2)
+    k_max = p.valve_gain * max(p.c1_star, p.c2_star) * p.rated_voltage
+    real = {
+        "laminar_orifice": p.bulk_modulus * k_max / math.sqrt(p.laminar_pressure_drop) / v_min,
+        "dry_friction": (p.static_force / p.tanh_velocity + p.viscous) / p.moving_mass,
+        "end_stop_damping": p.end_stop_damping / p.moving_mass,
+    }
+    if p.spool_model == "first_order":
+        real["spool"] = 1.0 / p.spool_time_constant
+    return {"oscillatory": osc, "real": real}
+
+
+# RK4 limits used by choose_substeps: h*omega <= 0.5 keeps the amplitude error of an undamped
+# mode below 3e-4 per step (RK4's is (h w)^6 / 144); h*lambda <= 1.5 keeps real modes well inside
+# RK4's stability interval (-2.785, 0).
+OSCILLATORY_LIMIT = 0.5
+REAL_LIMIT = 1.5
+
+
+def choose_substeps(params: BenchParams) -> int:
+    """RK4 substeps per control period: ``params.substeps`` if set (> 0), else from the rates.
+
+    n = max(ceil(T w_max / 0.5), ceil(T lambda_max / 1.5)) with T the period and w_max, lambda_max
+    the fastest oscillatory and real rates of :func:`stiffness`.
+    """
+    if params.substeps > 0:
+        return params.substeps
+    rates = stiffness(params)
+    w = max(rates["oscillatory"].values())
+    lam = max(rates["real"].values())
+    period = params.period
+    return max(1, math.ceil(period * w / OSCILLATORY_LIMIT), math.ceil(period * lam / REAL_LIMIT))
+
+
+class Plant:
+    """Fixed-step RK4 stepper of the bench model, one control period per :meth:`step` call.
+
+    Args:
+        params: bench parameters (``params.period`` is the step; ``choose_substeps`` the substeps).
+        x0: initial state (length 4, or ``params.n_states``); None for :func:`rest_state` at 0.
+        substeps: override the number of RK4 substeps per period.
+
+    Attributes (plain floats, read after each step):
+        t (s), y (m), v (m/s), a (m/s^2), p1, p2 (Pa), spool (V equivalent; = u when static),
+        u (V, the saturated command last applied), external_force (N, writable),
+        end_stop_contact (-1 lower stop, 0 none, +1 upper stop), pressure_clamps (count).
+    """
+
+    def __init__(self, params: BenchParams, x0=None, substeps: int | None = None):
+        self.params = params
+        self._rhs = _rhs_for(params)
+        self.substeps = int(substeps) if substeps else choose_substeps(params)
+        self.period = params.period
+        self._u_max = params.rated_voltage
+        self._p_min = params.tank_pressure
+        self._p_max = params.supply_pressure
+        self._n = params.n_states
+        self.external_force = 0.0
+        self.reset(x0)
+
+    def reset(self, x0=None) -> None:
+        """Restart at ``x0`` (default: at rest at mid stroke), t = 0, counters cleared."""
+        x = rest_state(self.params) if x0 is None else np.asarray(x0, dtype=float)
+        if x.shape not in ((4,), (self._n,)):
+            raise ValueError(f"x0 must have 4 or {self._n} elements, got shape {x.shape}")
+        full = [0.0] * 6
+        for i, value in enumerate(x):
+            full[i] = float(value)
+        self.y, self.v, self.p1, self.p2, self.spool, self._spool_rate = full
+        self.t = 0.0
+        self.u = 0.0
+        self.pressure_clamps = 0
+        self.a = self._rhs(self.y, self.v, self.p1, self.p2, self.spool, self._spool_rate,
+                           self.spool, self.external_force)[1]
+        self.end_stop_contact = self._contact(self.y)
+
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the state vector (length ``params.n_states``)."""
+        return np.array([self.y, self.v, self.p1, self.p2, self.spool,
+                         self._spool_rate][:self._n])
+
+    def _contact(self, y: float) -> int:
+        half = self.params.half_stroke
+        return 1 if y > half else (-1 if y < -half else 0)
+
+    def step(self, u: float, dt: float | None = None) -> None:
+        """Advance by one period (or ``dt`` s) with the valve command ``u`` (V) held constant.
+
+        ``u`` is saturated at the rated voltage (the valve amplifier's limit); a non-finite ``u``
+        is treated as 0 V (a centred spool), never integrated.
+        """
+        if not (u == u) or u in (math.inf, -math.inf):  # NaN or inf: centre the spool
+            u = 0.0
+        elif u > self._u_max:
+            u = self._u_max
+        elif u < -self._u_max:
+            u = -self._u_max
+        self.u = u
+        n = self.substeps
+        h = (self.period if dt is None else dt) / n
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        f = self._rhs
+        fe = self.external_force
+        p_min = self._p_min
+        p_max = self._p_max
+        y, v, p1, p2, s, sd = self.y, self.v, self.p1, self.p2, self.spool, self._spool_rate
+        for _ in range(n):
+            a1, b1, c1, d1, e1, g1 = f(y, v, p1, p2, s, sd, u, fe)
+            a2, b2, c2, d2, e2, g2 = f(y + h2 * a1, v + h2 * b1, p1 + h2 * c1, p2 + h2 * d1,
+                                       s + h2 * e1, sd + h2 * g1, u, fe)
+            a3, b3, c3, d3, e3, g3 = f(y + h2 * a2, v + h2 * b2, p1 + h2 * c2, p2 + h2 * d2,
+                                       s + h2 * e2, sd + h2 * g2, u, fe)
+            a4, b4, c4, d4, e4, g4 = f(y + h * a3, v + h * b3, p1 + h * c3, p2 + h * d3,
+                                       s + h * e3, sd + h * g3, u, fe)
+            y += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+            v += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+            p1 += h6 * (c1 + 2.0 * (c2 + c3) + c4)
+            p2 += h6 * (d1 + 2.0 * (d2 + d3) + d4)
+            s += h6 * (e1 + 2.0 * (e2 + e3) + e4)
+            sd += h6 * (g1 + 2.0 * (g2 + g3) + g4)
+            if p1 < p_min or p1 > p_max or p2 < p_min or p2 > p_max:
+                self.pressure_clamps += 1
+                p1 = p_min if p1 < p_min else (p_max if p1 > p_max else p1)
+                p2 = p_min if p2 < p_min else (p_max if p2 > p_max else p2)
+        self.y, self.v, self.p1, self.p2, self.spool, self._spool_rate = y, v, p1, p2, s, sd
+        if self._n == 4:
+            self.spool = u
+        self.t += self.period if dt is None else dt
+        self.a = f(y, v, p1, p2, s, sd, u, fe)[1]
+        self.end_stop_contact = self._contact(y)

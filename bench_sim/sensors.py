@@ -1,0 +1,167 @@
+"""Sensors of the bench: position encoder, chamber pressure transducers, accelerometer.
+
+API: each sensor has ``sample(true_value) -> float`` (SI in, SI out) and ``reset()`` (restarts its
+noise sequence from the seed). Noise comes from :class:`random.Random` seeded per sensor, so a run
+is repeatable (same seed, same samples) and a sample costs well under a microsecond.
+
+    ``Encoder(resolution=1e-6, noise_std=0.0, seed=0)``: optional white noise, then quantisation
+        to the resolution (an incremental encoder counts whole increments).
+    ``PressureSensor(range_min, range_max, resolution, noise_std, seed)``: noise, then
+        saturation to the range, then quantisation (the ADC).
+    ``Accelerometer(range, accuracy, noise_std, resolution, seed)``: the paper's +-100 g sensor
+        with +-2 % of range accuracy, modelled as a fixed offset drawn once per run (uniform in
+        +-accuracy * range) plus white noise, then saturation and quantisation. At the paper's test
+        accelerations (at most 2 m/s^2) its error (up to 19.6 m/s^2) dwarfs the signal, which is
+        why the paper estimates the acceleration instead.
+    ``sensors_from_params(params) -> BenchSensors``: the set configured in ``[sensors]``.
+"""
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+from bench_sim.params import BenchParams
+
+__all__ = ["Encoder", "PressureSensor", "Accelerometer", "BenchSensors", "sensors_from_params"]
+
+
+def _quantise(value: float, resolution: float) -> float:
+    return round(value / resolution) * resolution
+
+
+class Encoder:
+    """Linear position encoder.
+
+    Args:
+        resolution: one increment, m.
+        noise_std: standard deviation of white noise added before quantisation, m.
+        seed: seed of the noise.
+    """
+
+    def __init__(self, resolution: float = 1.0e-6, noise_std: float = 0.0, seed: int = 0):
+        if not resolution > 0.0:
+            raise ValueError(f"encoder resolution must be > 0 m, got {resolution!r}")
+        self.resolution = float(resolution)
+        self.noise_std = float(noise_std)
+        self.seed = seed
+        self._rng = random.Random(seed)
+
+    def reset(self) -> None:
+        self._rng = random.Random(self.seed)
+
+    def sample(self, position: float) -> float:
+        """Measured position, m, for the true ``position`` (m)."""
+        if self.noise_std > 0.0:
+            position += self._rng.gauss(0.0, self.noise_std)
+        return round(position / self.resolution) * self.resolution
+
+
+class PressureSensor:
+    """Pressure transducer with an ADC.
+
+    Args:
+        range_min, range_max: measuring range, Pa (the output saturates there).
+        resolution: ADC step, Pa.
+        noise_std: white noise standard deviation, Pa.
+        seed: seed of the noise.
+    """
+
+    def __init__(self, range_min: float = 0.0, range_max: float = 250.0e5,
+                 resolution: float = 1000.0, noise_std: float = 0.0, seed: int = 0):
+        if not range_max > range_min:
+            raise ValueError("pressure sensor range_max must be above range_min")
+        self.range_min = float(range_min)
+        self.range_max = float(range_max)
+        self.resolution = float(resolution)
+        self.noise_std = float(noise_std)
+        self.seed = seed
+        self._rng = random.Random(seed)
+
+    def reset(self) -> None:
+        self._rng = random.Random(self.seed)
+
+    def sample(self, pressure: float) -> float:
+        """Measured pressure, Pa, for the true ``pressure`` (Pa)."""
+        if self.noise_std > 0.0:
+            pressure += self._rng.gauss(0.0, self.noise_std)
+        if pressure > self.range_max:
+            pressure = self.range_max
+        elif pressure < self.range_min:
+            pressure = self.range_min
+        return round(pressure / self.resolution) * self.resolution
+
+
+class Accelerometer:
+    """Accelerometer with a range-relative accuracy (the paper's +-100 g, +-2 %).
+
+    Args:
+        range: full scale, m/s^2 (output saturates at +-range).
+        accuracy: accuracy as a fraction of the range; the offset is drawn uniformly in
+            +-accuracy * range once per run (per seed).
+        noise_std: white noise standard deviation, m/s^2.
+        resolution: output step, m/s^2.
+        seed: seed of the offset and the noise.
+    """
+
+    def __init__(self, range: float = 981.0, accuracy: float = 0.02, noise_std: float = 0.5,
+                 resolution: float = 1.0e-4, seed: int = 0):
+        self.range = float(range)
+        self.accuracy = float(accuracy)
+        self.noise_std = float(noise_std)
+        self.resolution = float(resolution)
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = random.Random(self.seed)
+        self.offset = self._rng.uniform(-self.accuracy, self.accuracy) * self.range
+
+    def sample(self, acceleration: float) -> float:
+        """Measured acceleration, m/s^2, for the true ``acceleration`` (m/s^2)."""
+        a = acceleration + self.offset
+        if self.noise_std > 0.0:
+            a += self._rng.gauss(0.0, self.noise_std)
+        if a > self.range:
+            a = self.range
+        elif a < -self.range:
+            a = -self.range
+        return round(a / self.resolution) * self.resolution
+
+
+@dataclass
+class BenchSensors:
+    """The bench's sensor set; ``accelerometer`` is None unless enabled."""
+
+    encoder: Encoder
+    pressure_1: PressureSensor
+    pressure_2: PressureSensor
+    accelerometer: Accelerometer | None
+
+    def reset(self) -> None:
+        for sensor in (self.encoder, self.pressure_1, self.pressure_2, self.accelerometer):
+            if sensor is not None:
+                sensor.reset()
+
+
+def sensors_from_params(params: BenchParams, seed: int | None = None) -> BenchSensors:
+    """Build the sensors of ``params.sensors``; each gets its own seed derived from ``seed``.
+
+    Args:
+        params: bench parameters.
+        seed: base seed; None uses ``params.sensors.seed``.
+    """
+    s = params.sensors
+    base = s.seed if seed is None else int(seed)
+    pressure = dict(range_min=s.pressure_range_min, range_max=s.pressure_range_max,
+                    resolution=s.pressure_resolution, noise_std=s.pressure_noise_std)
+    accelerometer = None
+    if s.accelerometer_enabled:
+        accelerometer = Accelerometer(s.accelerometer_range, s.accelerometer_accuracy,
+                                      s.accelerometer_noise_std, s.accelerometer_resolution,
+                                      seed=base * 4 + 3)
+    return BenchSensors(
+        encoder=Encoder(s.encoder_resolution, s.encoder_noise_std, seed=base * 4 + 0),
+        pressure_1=PressureSensor(**pressure, seed=base * 4 + 1),
+        pressure_2=PressureSensor(**pressure, seed=base * 4 + 2),
+        accelerometer=accelerometer,
+    )

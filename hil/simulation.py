@@ -1,0 +1,234 @@
+"""Model-in-the-loop closed loop: the bench model and the controller in one process, no CAN.
+
+Each control period k (t_k = k T): the sensors sample the plant's state at t_k, the controller
+computes u_k from them, and the plant integrates [t_k, t_k+1] with u_k held (zero-order hold),
+optionally after ``delay_periods`` whole periods of transport delay. Deterministic: the only
+randomness is the sensors', seeded.
+
+API:
+    ``simulate(bench_params, controller, duration, sensors=None, seed=None, delay_periods=0,
+        progress=None) -> SimulationResult``: all signals as numpy arrays (``result.signals``,
+        a dict name -> array, the names in ``SIGNALS``), plus ``result.criteria(start)``.
+    ``run_scenario(bench_params, controller_config, scenario=None, differentiator=None,
+        duration=None, seed=None, ...) -> SimulationResult``: builds the controller and runs.
+    ``SimulationResult.criteria(start) -> dict``: the paper's criteria from ``start`` (s) on:
+        max |y_meas - y_ref| (m), max |v_est - v_ref| (m/s), max |a_est - a_ref| (m/s^2) (the
+        estimates compared with the reference at the instant they belong to, t + lead), the same
+        against the model's true v and a, and the noise of the estimates (RMS of the part of the
+        estimation error above 20 Hz: a zero-phase 4th-order Butterworth high-pass).
+    ``SimulationResult.save_npz(path)``, ``save_csv(path)``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bench_sim.model import Plant
+from bench_sim.params import BenchParams
+from bench_sim.sensors import BenchSensors, sensors_from_params
+
+__all__ = ["simulate", "run_scenario", "SimulationResult", "SIGNALS", "NOISE_CUTOFF_HZ"]
+
+SIGNALS = ("t", "y", "v", "a", "p1", "p2", "y_meas", "p1_meas", "p2_meas", "y_ref", "v_ref",
+           "a_ref", "j_ref", "y_est", "v_est", "a_est", "u", "u_unsat", "fault", "end_stop",
+           "lambda0", "lambda1", "lambda2")
+UNITS = {"t": "s", "y": "m", "v": "m/s", "a": "m/s^2", "p1": "Pa", "p2": "Pa", "y_meas": "m",
+         "p1_meas": "Pa", "p2_meas": "Pa", "y_ref": "m", "v_ref": "m/s", "a_ref": "m/s^2",
+         "j_ref": "m/s^3", "y_est": "m", "v_est": "m/s", "a_est": "m/s^2", "u": "V",
+         "u_unsat": "V", "fault": "", "end_stop": "", "lambda0": "", "lambda1": "",
+         "lambda2": ""}
+NOISE_CUTOFF_HZ = 20.0
+
+
+@dataclass
+class SimulationResult:
+    """Signals of one closed-loop run (``signals[name]`` is an array over the periods).
+
+    Signals at index k belong to t_k, except ``y_est, v_est, a_est`` which the differentiator
+    returns for t_k + ``lead`` (``lead`` s, one period for explicit Euler). ``lambda0..2`` are the
+    differentiator's dynamic gains after the step (NaN for a differentiator without them).
+    """
+
+    signals: dict
+    period: float
+    lead: float
+    info: dict = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.signals[name]
+
+    def _aligned(self, name: str) -> np.ndarray:
+        """A reference/true signal shifted to the instants of the estimates (t + lead)."""
+        shift = int(round(self.lead / self.period))
+        x = self.signals[name]
+        if shift == 0:
+            return x
+        out = np.empty_like(x)
+        out[:-shift] = x[shift:]
+        out[-shift:] = np.nan
+        return out
+
+    def criteria(self, start: float) -> dict:
+        """The paper's criteria over t >= ``start`` (s); see the module docstring. SI units."""
+        from scipy.signal import butter, sosfiltfilt
+
+        s = self.signals
+        window = (s["t"] >= start)
+        v_ref = self._aligned("v_ref")
+        a_ref = self._aligned("a_ref")
+        v_true = self._aligned("v")
+        a_true = self._aligned("a")
+        ok = window & np.isfinite(v_ref)
+        if not ok.any():
+            raise ValueError(f"no samples after t = {start} s")
+        sos = butter(4, NOISE_CUTOFF_HZ, "highpass", fs=1.0 / self.period, output="sos")
+        dv = s["v_est"][ok] - v_true[ok]
+        da = s["a_est"][ok] - a_true[ok]
+        noise_v = float(np.sqrt(np.mean(sosfiltfilt(sos, dv) ** 2))) if dv.size > 30 else math.nan
+        noise_a = float(np.sqrt(np.mean(sosfiltfilt(sos, da) ** 2))) if da.size > 30 else math.nan
+        return {
+            "max_position_error": float(np.max(np.abs(s["y_meas"][window] - s["y_ref"][window]))),
+            "max_true_position_error": float(np.max(np.abs(s["y"][window] - s["y_ref"][window]))),
+            "max_velocity_error": float(np.max(np.abs(s["v_est"][ok] - v_ref[ok]))),
+            "max_acceleration_error": float(np.max(np.abs(s["a_est"][ok] - a_ref[ok]))),
+            "max_velocity_estimation_error": float(np.max(np.abs(dv))),
+            "max_acceleration_estimation_error": float(np.max(np.abs(da))),
+            "velocity_noise_rms": noise_v,
+            "acceleration_noise_rms": noise_a,
+            "max_abs_command": float(np.max(np.abs(s["u"][window]))),
+            "faults": int(np.sum(s["fault"])),
+            "end_stop_samples": int(np.sum(s["end_stop"] != 0)),
+            "criteria_start": float(start),
+        }
+
+    def save_npz(self, path: str | Path) -> Path:
+        """All signals in one ``.npz`` (numpy arrays by name, SI units), plus ``period``/``lead``."""
+        path = Path(path)
+        np.savez_compressed(path, period=self.period, lead=self.lead, **self.signals)
+        return path
+
+    def save_csv(self, path: str | Path) -> Path:
+        """All signals as CSV, one row per period; the header names each column with its unit."""
+        path = Path(path)
+        names = [n for n in SIGNALS if n in self.signals]
+        header = ",".join(f"{n} [{UNITS[n]}]" if UNITS.get(n) else n for n in names)
+        table = np.column_stack([self.signals[n] for n in names])
+        np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
+        return path
+
+
+def simulate(bench_params: BenchParams, controller, duration: float,
+             sensors: BenchSensors | None = None, seed: int | None = None,
+             delay_periods: int = 0, x0=None, progress=None) -> SimulationResult:
+    """Run the closed loop for ``duration`` s at the controller's period.
+
+    Args:
+        bench_params: the simulated bench (its ``period`` must equal the controller's).
+        controller: a :class:`hil.controller.Controller` (it is reset first).
+        duration: simulated time, s.
+        sensors: the sensor set; None builds it from ``bench_params`` with ``seed``.
+        seed: sensor noise seed (None: the one in ``bench_params``).
+        delay_periods: whole periods between computing u_k and applying it (0: applied at once).
+        x0: initial plant state (None: at rest at mid stroke).
+        progress: optional callable ``progress(n_periods_done)``, called every 1000 periods.
+
+    Returns:
+        The signals, as a :class:`SimulationResult`.
+    """
+    period = controller.period
+    if abs(bench_params.period - period) > 1e-12:
+        raise ValueError(f"bench period {bench_params.period} s != controller period {period} s")
+    n = int(round(duration / period))
+    plant = Plant(bench_params, x0)
+    if sensors is None:
+        sensors = sensors_from_params(bench_params, seed)
+    sensors.reset()
+    controller.reset()
+    diff = controller.differentiator
+    has_gains = hasattr(diff, "lambda0")
+    enc = sensors.encoder.sample
+    ps1 = sensors.pressure_1.sample
+    ps2 = sensors.pressure_2.sample
+    cstep = controller.step
+    pstep = plant.step
+    queue = [0.0] * delay_periods
+    cols = {name: [0.0] * n for name in SIGNALS}
+    (c_t, c_y, c_v, c_a, c_p1, c_p2, c_ym, c_p1m, c_p2m, c_yr, c_vr, c_ar, c_jr, c_ye, c_ve, c_ae,
+     c_u, c_uu, c_f, c_es, c_l0, c_l1, c_l2) = (cols[name] for name in SIGNALS)
+    nan = math.nan
+    for k in range(n):
+        t = k * period
+        y_m = enc(plant.y)
+        p1_m = ps1(plant.p1)
+        p2_m = ps2(plant.p2)
+        u = cstep(t, y_m, p1_m, p2_m)
+        c_t[k] = t
+        c_y[k] = plant.y
+        c_v[k] = plant.v
+        c_a[k] = plant.a
+        c_p1[k] = plant.p1
+        c_p2[k] = plant.p2
+        c_ym[k] = y_m
+        c_p1m[k] = p1_m
+        c_p2m[k] = p2_m
+        c_yr[k] = controller.y_ref
+        c_vr[k] = controller.v_ref
+        c_ar[k] = controller.a_ref
+        c_jr[k] = controller.j_ref
+        c_ye[k] = controller.y_est
+        c_ve[k] = controller.v_est
+        c_ae[k] = controller.a_est
+        c_u[k] = u
+        c_uu[k] = controller.u_unsat
+        c_f[k] = 1.0 if controller.fault else 0.0
+        c_es[k] = plant.end_stop_contact
+        if has_gains:
+            c_l0[k] = diff.lambda0
+            c_l1[k] = diff.lambda1
+            c_l2[k] = diff.lambda2
+        else:
+            c_l0[k] = c_l1[k] = c_l2[k] = nan
+        if delay_periods:
+            queue.append(u)
+            u = queue.pop(0)
+        pstep(u)
+        if progress is not None and k % 1000 == 999:
+            progress(1000)
+    signals = {name: np.asarray(col, dtype=float) for name, col in cols.items()}
+    lead = float(getattr(diff, "lead", period))
+    info = {"substeps": plant.substeps, "pressure_clamps": plant.pressure_clamps,
+            "differentiator": diff.settings() if hasattr(diff, "settings") else repr(diff),
+            "delay_periods": delay_periods,
+            "seed": bench_params.sensors.seed if seed is None else seed}
+    return SimulationResult(signals, period, lead, info)
+
+
+def run_scenario(bench_params: BenchParams, controller_config, scenario: str | None = None,
+                 differentiator: str | None = None, duration: float | None = None,
+                 seed: int | None = None, delay_periods: int = 0, progress=None,
+                 **gain_overrides) -> SimulationResult:
+    """Build the controller for a scenario of ``controller_config`` and run it.
+
+    Args:
+        bench_params: simulated bench (also the controller's nominal model).
+        controller_config: :class:`hil.controller.ControllerConfig`.
+        scenario: "test1", "test2", "custom" (None: the config's choice).
+        differentiator: registry name overriding the config's.
+        duration: s (None: the scenario's).
+        seed: sensor seed.
+        gain_overrides: keywords overriding the differentiator's gains (e.g. lambda_init=...).
+    """
+    from hil.controller import Controller
+
+    name = controller_config.differentiator if differentiator is None else differentiator
+    cfg = controller_config.with_differentiator(name, **gain_overrides)
+    scen = cfg.scenario(scenario)
+    ctl = Controller.from_config(cfg, bench_params, scen.trajectory, name)
+    result = simulate(bench_params, ctl, scen.duration if duration is None else duration,
+                      seed=seed, delay_periods=delay_periods, progress=progress)
+    result.info.update({"scenario": scen.name, "criteria_start": scen.criteria_start,
+                        "law": {"c1": cfg.law.c1, "c2": cfg.law.c2, "c3": cfg.law.c3}})
+    return result
