@@ -69,6 +69,15 @@ def test_python_can_receives_cangen(smoke):
     assert cu["python_can_dlcs"] == [8]
 
 
+def test_hil_buses_picks_socketcan_vcan0_on_a_real_kernel(smoke):
+    _no_error(smoke, "hil_buses")
+    hb = smoke["hil_buses"]
+    assert hb["usable"] and hb["up"] and hb["kind"] == "vcan"
+    assert (hb["plan_interface"], hb["plan_channel"], hb["plan_source"]) == \
+        ("socketcan", "vcan0", "default")
+    assert hb["opened"] == "SocketcanBus"
+
+
 def test_can_gw_forwards_vcan0_to_vcan1(smoke):
     _no_error(smoke, "gateway")
     gw = smoke["gateway"]

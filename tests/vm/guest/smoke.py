@@ -8,6 +8,7 @@ Checks, each recorded and never raised (the host-side tests assert on them):
     E2E-sealed frame, a kernel-side filter (can_filters), kernel timestamps;
   * can-utils: ``candump -L`` logs what ``cangen`` sends, python-can receives cangen's frames and
     reads candump's log file back;
+  * hil.buses: vcan0 usable, the default bus plan is socketcan/vcan0 (no fallback);
   * can-gw (``cangw``) forwards vcan0 -> vcan1 when the module and tool are there.
 """
 from __future__ import annotations
@@ -139,6 +140,20 @@ def _can_utils():
     seq = [m.data[0] for m in parsed if m.arbitration_id == 0x123]
     out["logreader_increment_ok"] = all((b - a) % 256 == 1 for a, b in zip(seq, seq[1:]))
     return out
+
+
+@check("hil_buses")
+def _hil_buses():
+    """hil.buses on a real kernel: vcan0 usable, the default plan is socketcan/vcan0, no fallback."""
+    from hil.buses import open_bus, select_bus, vcan_status
+
+    status = vcan_status("vcan0")
+    plan = select_bus()
+    with open_bus(plan) as bus:
+        kind = type(bus).__name__
+    return {"usable": status.usable, "kind": status.kind, "up": status.up,
+            "plan_interface": plan.interface, "plan_channel": plan.channel,
+            "plan_source": plan.source, "opened": kind, "message": plan.message}
 
 
 @check("gateway")
