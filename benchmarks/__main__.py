@@ -18,7 +18,7 @@ HERE = Path(__file__).resolve().parent
 
 def available() -> list[str]:
     """Names of the benchmark modules (``bench_<name>.py``)."""
-    return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules([str(HERE)]))
+    return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules([str(HERE)])
                   if m.name.startswith("bench_"))
 
 
