@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.errors import UserInputError
+from hil.rt.mapped import MappedRecords, load_records
 
 __all__ = ["RECORD", "JitterLog", "load", "summarize", "to_csv", "percentiles"]
 
@@ -59,30 +59,25 @@ class JitterLog:
     """
 
     def __init__(self, path: str | Path, capacity: int, period_s: float):
-        if capacity < 1:
-            raise UserInputError(f"jitter log capacity must be >= 1, got {capacity}")
-        self.path = Path(path)
-        self.capacity = int(capacity)
+        self._records = MappedRecords(path, RECORD, capacity)
+        self.path = self._records.path
+        self.capacity = self._records.capacity
         self.period_ns = int(round(period_s * 1e9))
         self.count = 0
-        self._array = np.lib.format.open_memmap(self.path, mode="w+", dtype=RECORD,
-                                                shape=(self.capacity,))
-        self._array[:] = np.zeros(1, dtype=RECORD)  # pre-touch every page now, not in the loop
-        self._array.flush()
+        v = self._records.views
         # One plain view per field: storing into a 1-D field view is a cheap scalar store.
-        a = self._array
-        self._cycle = a["cycle"]
-        self._tick = a["tick"]
-        self._planned = a["planned_ns"]
-        self._wake = a["wake_ns"]
-        self._compute = a["compute_ns"]
-        self._send = a["send_ns"]
-        self._age = a["sample_age_ns"]
-        self._counter = a["encoder_counter"]
-        self._skipped = a["skipped"]
-        self._overrun = a["overrun"]
-        self._state = a["state"]
-        self._valid = a["valid"]
+        self._cycle = v["cycle"]
+        self._tick = v["tick"]
+        self._planned = v["planned_ns"]
+        self._wake = v["wake_ns"]
+        self._compute = v["compute_ns"]
+        self._send = v["send_ns"]
+        self._age = v["sample_age_ns"]
+        self._counter = v["encoder_counter"]
+        self._skipped = v["skipped"]
+        self._overrun = v["overrun"]
+        self._state = v["state"]
+        self._valid = v["valid"]
 
     def record(self, cycle: int, tick: int, planned_ns: int, wake_ns: int, compute_ns: int,
                send_ns: int, sample_age_ns: int, encoder_counter: int, skipped: int,
@@ -106,21 +101,14 @@ class JitterLog:
 
     def flush(self) -> None:
         """Ask the kernel to write the mapped pages back to disk (``msync``); not for the 1 ms path."""
-        self._array.flush()
+        self._records.flush()
 
     def close(self) -> None:
         """Flush and release the mapping."""
-        if self._array is not None:
-            self._array.flush()
-            del self._cycle, self._tick, self._planned, self._wake, self._compute, self._send
-            del self._age, self._counter, self._skipped, self._overrun, self._state, self._valid
-            mm = getattr(self._array, "_mmap", None)
-            self._array = None
-            if mm is not None:
-                try:
-                    mm.close()
-                except BufferError:
-                    pass  # another view is still alive; the mapping goes with it
+        for name in ("_cycle", "_tick", "_planned", "_wake", "_compute", "_send", "_age",
+                     "_counter", "_skipped", "_overrun", "_state", "_valid"):
+            setattr(self, name, None)
+        self._records.close()
 
     def __enter__(self) -> "JitterLog":
         return self
@@ -135,17 +123,7 @@ def load(path: str | Path) -> np.ndarray:
     Raises:
         UserInputError: the file is missing or not a jitter log.
     """
-    path = Path(path)
-    try:
-        array = np.load(path, mmap_mode="r")
-    except FileNotFoundError:
-        raise UserInputError(f"{path}: jitter log not found") from None
-    except (ValueError, OSError) as exc:
-        raise UserInputError(f"{path}: not a .npy jitter log ({exc})") from None
-    if array.dtype != RECORD:
-        raise UserInputError(f"{path}: unexpected record layout {array.dtype}; expected {RECORD}")
-    valid = np.asarray(array[array["valid"] == 1])
-    return valid[np.argsort(valid["cycle"], kind="stable")]
+    return load_records(path, RECORD, "jitter log")
 
 
 def percentiles(values: np.ndarray, scale: float = 1e-3) -> dict:

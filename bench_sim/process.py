@@ -1,0 +1,505 @@
+"""The bench process: the plant in real time (or lockstep) on a CAN bus.
+
+Every period (1 ms by default) the bench node
+
+1. reads every frame waiting on the bus: valve commands go through an E2E :class:`FrameGuard`
+   (rejects counted by reason), controller heartbeats and emergencies are noted;
+2. applies its valve-command watchdog: no valid command (or ``Enable = 0``) for ``valve_timeout_s``
+   (default 5 ms, measured from the cycle that first saw the last valid command) centres the
+   spool (u = 0) and sets bit 0 of the heartbeat ``Flags``, as servovalve electronics do; valid
+   commands clear it again;
+3. samples its sensors (``bench_sim.sensors``, then the fault injector), and sends the encoder
+   and pressure frames (and the accelerometer frame when enabled);
+4. records the true state in a memory-mapped ``bench.npy`` (see :data:`BENCH_RECORD`);
+5. integrates the plant (``bench_sim.model.Plant``) over the next period with the command held
+   (zero-order hold): the command read at tick k acts on [t_k, t_k+1].
+
+Heartbeats every 100 ms and on every change of state or flags. In realtime the loop runs on its own
+:class:`hil.rt.clocks.RealtimeClock`, free-running like an encoder; ticks lost to an overrun are
+integrated anyway so that bench time stays wall time.
+
+Lockstep (see ``docs/hil.md``): the bench first waits for a controller heartbeat, then for each
+step k sends the sensor frames of x(t_k), waits for one valve-command frame per
+ChamberPressures frame it put on the bus (with a wall-clock timeout, counted as a stall), applies
+it and advances exactly one period. Fault injection stays deterministic: drops, delays and
+duplicates change how many commands are awaited, never the timing.
+"""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bench_sim.faults import FaultInjector, Scenario, corrupt_in_place
+from bench_sim.model import Plant
+from bench_sim.params import BenchParams
+from bench_sim.sensors import sensors_from_params
+from hil.e2e import seal
+from hil.frames import ACCEPTED, FrameCodecs, FrameGuard
+from hil.rt.clocks import Clock
+from hil.rt.mapped import MappedRecords
+from hil.rt.states import FaultCode, State
+
+__all__ = ["BenchNode", "BenchOptions", "BENCH_RECORD", "FLAG_WATCHDOG", "FLAG_END_STOP",
+           "FLAG_FAULT_INJECTION", "FLAG_LOCKSTEP", "install_stop_handlers"]
+
+FLAG_WATCHDOG = 0x01
+FLAG_END_STOP = 0x02
+FLAG_FAULT_INJECTION = 0x04
+FLAG_LOCKSTEP = 0x08
+
+#: One record per bench step: the truth the controller's estimates are judged against.
+BENCH_RECORD = np.dtype([
+    ("cycle", "<i8"),          # step k
+    ("t", "<f8"),              # bench time t_k, s
+    ("wall_ns", "<i8"),        # time.monotonic_ns() when the sensor frames were sent
+    ("y", "<f8"), ("v", "<f8"), ("a", "<f8"),   # true position m, velocity m/s, accel m/s^2
+    ("p1", "<f8"), ("p2", "<f8"),               # true chamber pressures, Pa
+    ("y_meas", "<f8"), ("p1_meas", "<f8"), ("p2_meas", "<f8"),  # what was sent
+    ("u", "<f8"),              # command applied over [t_k, t_k+1], V (0 when watchdog tripped)
+    ("u_cmd", "<f8"),          # newest valid commanded voltage, V
+    ("load_n", "<f8"),         # external force, N
+    ("encoder_counter", "<i2"),  # alive counter of the encoder frame of this step
+    ("command_echo", "<i2"),   # EncoderCounterEcho of the newest valid command (-1 none)
+    ("flags", "u1"),
+    ("state", "u1"),
+    ("valid", "u1"),
+    ("_pad", "V5"),
+])
+
+
+@dataclass
+class BenchOptions:
+    """Run options of the bench node.
+
+    Attributes:
+        valve_timeout_s: valve-command watchdog (s).
+        heartbeat_period_s: heartbeat period (s).
+        duration_s: stop after this much bench time (s); None = until stopped.
+        lockstep_timeout_s: in lockstep, how long to wait (wall time) for a command before
+            advancing anyway (counted as a stall).
+        lockstep_start_timeout_s: in lockstep, how long to wait for the controller's heartbeat.
+        record_path: where to write ``bench.npy``; None = no record.
+        summary_path: where to write the JSON summary at the end; None = none.
+        capacity: record slots (default: duration / period + 10 s worth, or 10 minutes).
+    """
+
+    valve_timeout_s: float = 5e-3
+    heartbeat_period_s: float = 0.1
+    duration_s: float | None = None
+    lockstep_timeout_s: float = 2.0
+    lockstep_start_timeout_s: float = 30.0
+    record_path: Path | None = None
+    summary_path: Path | None = None
+    capacity: int | None = None
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (the loop then ends cleanly and flushes its logs)."""
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+class BenchNode:
+    """The simulated bench on a python-can bus.
+
+    Args:
+        bus: an open python-can bus (the node does not close it).
+        codecs: from :func:`hil.frames.load_codecs`.
+        params: bench parameters (the plant period is the loop period).
+        clock: :class:`hil.rt.clocks.RealtimeClock` or ``LockstepClock`` with that period.
+        scenario: faults to inject (None: none).
+        options: :class:`BenchOptions`.
+        x0: initial plant state (default: at rest at mid-stroke).
+    """
+
+    def __init__(self, bus: can.BusABC, codecs: FrameCodecs, params: BenchParams, clock: Clock,
+                 scenario: Scenario | None = None, options: BenchOptions | None = None,
+                 x0=None):
+        self.bus = bus
+        self.codecs = codecs
+        self.params = params
+        self.clock = clock
+        self.options = options or BenchOptions()
+        self.period = params.period
+        if abs(clock.period_s - self.period) > 1e-12:
+            raise ValueError(f"clock period {clock.period_s} s differs from the plant period "
+                             f"{self.period} s (configs/bench.toml [integration] period)")
+        self.lockstep = clock.simulated
+        self.plant = Plant(params, x0)
+        self.sensors = sensors_from_params(params)
+        self.injector = FaultInjector(scenario, self.period)
+        self.command_guard = FrameGuard(codecs.valve_command)
+        self.heartbeat_guard = FrameGuard(codecs.controller_heartbeat)
+        self.emergency_guard = FrameGuard(codecs.controller_emergency)
+        self.unknown_id = 0
+        self.own_echo = 0
+        self._own_ids = {codecs.encoder_position.frame_id, codecs.chamber_pressures.frame_id,
+                         codecs.accelerometer.frame_id, codecs.bench_heartbeat.frame_id,
+                         codecs.bench_emergency.frame_id}
+        self._msg_enc = codecs.encoder_position.new_message()
+        self._msg_prs = codecs.chamber_pressures.new_message()
+        self._msg_acc = codecs.accelerometer.new_message()
+        self._msg_hb = codecs.bench_heartbeat.new_message()
+        self._msg_em = codecs.bench_emergency.new_message()
+        self._pending: deque = deque()        # delayed outgoing frames: (due_step, id, bytes)
+        self._rx_delayed: deque = deque()     # delayed incoming commands: (due_step, msg)
+        self.stop_event = threading.Event()
+        # Command state
+        self.u_cmd = 0.0
+        self.enable = 0
+        self.command_echo = -1
+        self._cmd_seen_step = -1
+        self.watchdog_tripped = True
+        self.watchdog_events: list[dict] = []
+        self.controller_state = -1
+        self.controller_fault = 0
+        self.controller_heartbeats = 0
+        self.controller_emergencies: list[dict] = []
+        self.stalls = 0
+        self.step = 0
+        self.late_ticks = 0
+        self.state = State.INIT
+        self.fault_code = 0
+        self._counter = 0
+        self._hb_counter = 0
+        self._em_counter = 0
+        self._last_hb_step = -10 ** 9
+        self._last_hb_key = None
+        self.sent = {"EncoderPosition": 0, "ChamberPressures": 0, "Accelerometer": 0,
+                     "BenchHeartbeat": 0, "BenchEmergency": 0}
+        self.records: MappedRecords | None = None
+        self.error: str | None = None
+
+    # -- receiving ----------------------------------------------------------------------------
+    def _receive(self, msg: can.Message) -> bool:
+        """Handle one received frame; True if it was a valve-command-ID frame."""
+        arb = msg.arbitration_id
+        if arb == self.command_guard.frame_id and not msg.is_error_frame:
+            plan = self.injector.tx_plan("ValveCommand")
+            if plan.drop:
+                return True
+            if plan.delay_steps:
+                self._rx_delayed.append((self.step + plan.delay_steps, msg))
+                return True
+            if plan.corrupt:
+                data = bytearray(msg.data)
+                arb2, length = corrupt_in_place(data, plan.corrupt, arb, seal)
+                msg = can.Message(arbitration_id=arb2, data=data[:length], dlc=length,
+                                  is_extended_id=False, timestamp=msg.timestamp)
+            self._command(msg)
+            for _ in range(plan.copies):
+                self._command(msg)
+            return True
+        if arb == self.heartbeat_guard.frame_id:
+            if self.heartbeat_guard.check(msg) == ACCEPTED:
+                state, fault, _flags, _late, _c = self.codecs.controller_heartbeat.unpack(msg.data)
+                self.controller_state = state
+                self.controller_fault = fault
+                self.controller_heartbeats += 1
+        elif arb == self.emergency_guard.frame_id:
+            if self.emergency_guard.check(msg) == ACCEPTED:
+                fault, state, detail, _c = self.codecs.controller_emergency.unpack(msg.data)
+                self.controller_emergencies.append(
+                    {"t": self.step * self.period, "fault": FaultCode(fault).name
+                     if fault in FaultCode._value2member_map_ else fault, "detail": detail})
+        elif arb in self._own_ids:
+            self.own_echo += 1  # udp_multicast delivers a node's own frames back to it
+        else:
+            self.unknown_id += 1
+        return False
+
+    def _command(self, msg: can.Message) -> None:
+        if msg.arbitration_id != self.command_guard.frame_id:
+            self.unknown_id += 1
+            return
+        if self.command_guard.check(msg) == ACCEPTED:
+            voltage, enable, echo, _c = self.codecs.valve_command.unpack(msg.data)
+            self.u_cmd = voltage
+            self.enable = enable
+            self.command_echo = echo
+            self._cmd_seen_step = self.step
+
+    def _drain(self) -> None:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                break
+            self._receive(msg)
+        while self._rx_delayed and self._rx_delayed[0][0] <= self.step:
+            self._command(self._rx_delayed.popleft()[1])
+
+    def _await_commands(self, n: int) -> None:
+        """Lockstep: block until ``n`` valve-command-ID frames arrived (or the timeout)."""
+        got = 0
+        deadline = time.monotonic() + self.options.lockstep_timeout_s
+        recv = self.bus.recv
+        while got < n and not self.stop_event.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.stalls += 1
+                break
+            msg = recv(min(remaining, 0.05))
+            if msg is not None and self._receive(msg):
+                got += 1
+        while self._rx_delayed and self._rx_delayed[0][0] <= self.step:
+            self._command(self._rx_delayed.popleft()[1])
+
+    # -- the valve-command watchdog ---------------------------------------------------------
+    def _valve_voltage(self) -> float:
+        age_steps = self.step - self._cmd_seen_step if self._cmd_seen_step >= 0 else 10 ** 9
+        stale = age_steps * self.period >= self.options.valve_timeout_s - 1e-12
+        tripped = stale or not self.enable
+        if tripped != self.watchdog_tripped:
+            if self._cmd_seen_step >= 0:
+                self.watchdog_events.append({
+                    "t": self.step * self.period,
+                    "event": "spool centred" if tripped else "commands valid again",
+                    "reason": ("no valid valve command for "
+                               f"{age_steps * self.period * 1e3:.1f} ms" if stale else
+                               "Enable = 0" if tripped else "")})
+            self.watchdog_tripped = tripped
+        if tripped:
+            return 0.0
+        u = self.u_cmd
+        limit = self.params.rated_voltage
+        return limit if u > limit else -limit if u < -limit else u
+
+    # -- sending ----------------------------------------------------------------------------
+    def _send_frame(self, name: str, msg: can.Message) -> int:
+        """Send one sensor frame through the fault injector; returns copies put on the bus."""
+        plan = self.injector.tx_plan(name)
+        if plan.drop:
+            return 0
+        if plan.delay_steps:
+            self._pending.append((self.step + plan.delay_steps, msg.arbitration_id,
+                                  bytes(msg.data)))
+            return 0
+        out = msg
+        if plan.corrupt:
+            data = bytearray(msg.data)
+            arb, length = corrupt_in_place(data, plan.corrupt, msg.arbitration_id, seal)
+            out = can.Message(arbitration_id=arb, data=data[:length], dlc=length,
+                              is_extended_id=False)
+        self.bus.send(out)
+        for _ in range(plan.copies):
+            self.bus.send(out)
+        self.sent[name] += 1 + plan.copies
+        return (1 + plan.copies) if out.arbitration_id == msg.arbitration_id else 0
+
+    def _release_delayed(self) -> int:
+        """Send delayed frames now due; returns how many were ChamberPressures frames."""
+        markers = 0
+        prs_id = self.codecs.chamber_pressures.frame_id
+        while self._pending and self._pending[0][0] <= self.step:
+            _due, arb, data = self._pending.popleft()
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            if arb == prs_id:
+                markers += 1
+        return markers
+
+    def _heartbeat(self, flags: int, force: bool = False) -> None:
+        key = (self.state, self.fault_code, flags)
+        hb_steps = max(1, int(round(self.options.heartbeat_period_s / self.period)))
+        if not force and key == self._last_hb_key and self.step - self._last_hb_step < hb_steps:
+            return
+        plan = self.injector.tx_plan("BenchHeartbeat")
+        self._last_hb_key = key
+        self._last_hb_step = self.step
+        self.codecs.bench_heartbeat.pack_into(self._msg_hb.data, int(self.state),
+                                              self.fault_code, flags,
+                                              min(self.late_ticks, 0xFFFF), self._hb_counter)
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        if not plan.drop:
+            self.bus.send(self._msg_hb)
+            self.sent["BenchHeartbeat"] += 1
+
+    def _emergency(self, code: int) -> None:
+        self.codecs.bench_emergency.pack_into(self._msg_em.data, code, int(self.state), 0,
+                                              self._em_counter)
+        self._em_counter = (self._em_counter + 1) & 0xFF
+        self.bus.send(self._msg_em)
+        self.sent["BenchEmergency"] += 1
+
+    # -- the loop -----------------------------------------------------------------------------
+    def _capacity(self) -> int:
+        if self.options.capacity:
+            return self.options.capacity
+        seconds = (self.options.duration_s + 10.0) if self.options.duration_s else 600.0
+        return int(seconds / self.period) + 16
+
+    def _wait_for_controller(self) -> bool:
+        """Lockstep start: heartbeats every 100 ms (wall) until the controller's is seen."""
+        deadline = time.monotonic() + self.options.lockstep_start_timeout_s
+        next_hb = 0.0
+        while not self.stop_event.is_set() and time.monotonic() < deadline:
+            if time.monotonic() >= next_hb:
+                self._heartbeat(FLAG_LOCKSTEP | FLAG_WATCHDOG, force=True)
+                next_hb = time.monotonic() + self.options.heartbeat_period_s
+            msg = self.bus.recv(0.02)
+            if msg is not None:
+                self._receive(msg)
+            if self.controller_heartbeats:
+                return True
+        return False
+
+    def run(self) -> dict:
+        """Run until stopped (``stop_event``, SIGINT/SIGTERM handlers) or ``duration_s``.
+
+        Returns:
+            The summary dict (also written to ``options.summary_path``).
+        """
+        opts = self.options
+        period = self.period
+        if opts.record_path is not None:
+            self.records = MappedRecords(opts.record_path, BENCH_RECORD, self._capacity())
+        rec = self.records.views if self.records is not None else None
+        plant = self.plant
+        sensors = self.sensors
+        injector = self.injector
+        enc_codec = self.codecs.encoder_position
+        prs_codec = self.codecs.chamber_pressures
+        acc_codec = self.codecs.accelerometer
+        accel = sensors.accelerometer
+        msg_enc, msg_prs, msg_acc = self._msg_enc, self._msg_prs, self._msg_acc
+        clock = self.clock
+        stop = self.stop_event
+        lockstep = self.lockstep
+        monotonic_ns = time.monotonic_ns
+        max_steps = (int(round(opts.duration_s / period)) if opts.duration_s else None)
+        self.state = State.RUN
+        started = not lockstep or self._wait_for_controller()
+        if not started and not stop.is_set():
+            self.error = "no controller heartbeat within the lockstep start timeout"
+        clock.start()
+        last_tick = 0
+        bench_fault_active = 0
+        try:
+            while started and not stop.is_set():
+                k = self.step
+                if max_steps is not None and k >= max_steps:
+                    break
+                t = k * period
+                injector.begin_step(t)
+                if not lockstep:
+                    self._drain()
+                # Bench-side emergency (fault injection)
+                code = injector.bench_fault_code()
+                if code != bench_fault_active:
+                    if code:
+                        self.state = State.FAULT
+                        self.fault_code = code
+                        self._emergency(code)
+                    else:
+                        self.state = State.RUN
+                        self.fault_code = 0
+                    bench_fault_active = code
+                # Sample the sensors at t_k and send.
+                y_meas = injector.position(sensors.encoder.sample(plant.y))
+                p1_meas, p2_meas = injector.pressures(sensors.pressure_1.sample(plant.p1),
+                                                      sensors.pressure_2.sample(plant.p2))
+                counter = self._counter
+                self._counter = (counter + 1) & 0xFF
+                contact = plant.end_stop_contact != 0
+                enc_codec.pack_into(msg_enc.data, y_meas, 0x03 if contact else 0x01, counter)
+                prs_codec.pack_into(msg_prs.data, p1_meas, p2_meas, 0x01, counter)
+                wall = monotonic_ns()
+                markers = self._release_delayed()
+                self._send_frame("EncoderPosition", msg_enc)
+                markers += self._send_frame("ChamberPressures", msg_prs)
+                if accel is not None:
+                    acc_codec.pack_into(msg_acc.data, accel.sample(plant.a), 0x01, counter)
+                    self._send_frame("Accelerometer", msg_acc)
+                if lockstep and markers:
+                    self._await_commands(markers)
+                u = self._valve_voltage()
+                flags = ((FLAG_WATCHDOG if self.watchdog_tripped else 0)
+                         | (FLAG_END_STOP if contact else 0)
+                         | (FLAG_FAULT_INJECTION if injector.active else 0)
+                         | (FLAG_LOCKSTEP if lockstep else 0))
+                self._heartbeat(flags)
+                load = injector.load_force()
+                if rec is not None:
+                    i = k % self.records.capacity
+                    rec["valid"][i] = 0
+                    rec["cycle"][i] = k
+                    rec["t"][i] = t
+                    rec["wall_ns"][i] = wall
+                    rec["y"][i] = plant.y
+                    rec["v"][i] = plant.v
+                    rec["a"][i] = plant.a
+                    rec["p1"][i] = plant.p1
+                    rec["p2"][i] = plant.p2
+                    rec["y_meas"][i] = y_meas
+                    rec["p1_meas"][i] = p1_meas
+                    rec["p2_meas"][i] = p2_meas
+                    rec["u"][i] = u
+                    rec["u_cmd"][i] = self.u_cmd
+                    rec["load_n"][i] = load
+                    rec["encoder_counter"][i] = counter
+                    rec["command_echo"][i] = self.command_echo
+                    rec["flags"][i] = flags
+                    rec["state"][i] = int(self.state)
+                    rec["valid"][i] = 1
+                # Advance the physics over [t_k, t_k+1] with u held.
+                plant.external_force = load
+                plant.step(u)
+                self.step = k + 1
+                if not lockstep:
+                    clock.wait()
+                    skipped = clock.tick - last_tick - 1
+                    last_tick = clock.tick
+                    if skipped > 0:  # the loop overran: keep bench time = wall time
+                        self.late_ticks += skipped
+                        for _ in range(skipped):
+                            plant.step(u)
+                            self.step += 1
+        finally:
+            self.state = State.STOPPED
+            try:
+                self._heartbeat(0, force=True)
+            except can.CanError:
+                pass
+            if self.records is not None:
+                self.records.close()
+        summary = self.summary()
+        if opts.summary_path is not None:
+            Path(opts.summary_path).write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def summary(self) -> dict:
+        """What the bench saw and did (for the launcher's report)."""
+        return {
+            "steps": self.step,
+            "bench_time_s": self.step * self.period,
+            "clock": self.clock.name,
+            "late_ticks": self.late_ticks,
+            "lockstep_stalls": self.stalls,
+            "frames_sent": dict(self.sent),
+            "valve_command_frames": self.command_guard.counts(),
+            "controller_heartbeat_frames": self.heartbeat_guard.counts(),
+            "unknown_id": self.unknown_id,
+            "own_echo": self.own_echo,
+            "watchdog_events": list(self.watchdog_events),
+            "controller_emergencies": list(self.controller_emergencies),
+            "faults": self.injector.scenario.describe(),
+            "fault_hits": self.injector.hits(),
+            "last_command_v": self.u_cmd,
+            "last_enable": self.enable,
+            "watchdog_tripped_at_end": self.watchdog_tripped,
+            "pressure_clamps": getattr(self.plant, "pressure_clamps", 0),
+            "error": self.error,
+        }

@@ -1,0 +1,568 @@
+"""The 1 ms control process: E2E-checked sensor frames in, backstepping command out, on any bus.
+
+One cycle (realtime clock: woken at an absolute deadline; lockstep: woken by the bench's
+ChamberPressures frame of the step)::
+
+    drain the bus (Dispatcher + FrameGuards: rejects counted by reason)
+    -> supervisor.check (encoder/pressure timeouts, plausibility, soft limits, bench faults)
+    -> controller.step(t, y, p1, p2)   (differentiator + law; N2OD by default) if RUN, else 0 V
+    -> supervisor.output (non-finite -> FAULT) -> pack ValveCommand -> bus.send
+    -> jitter record, signal record (memory-mapped .npy files), heartbeat when due
+
+States INIT -> RUN -> FAULT -> STOPPED (:mod:`hil.rt.states`). In every state but RUN the command
+is 0 V with ``Enable = 0`` (spool centred). Arming: after ``arm_after`` consecutive cycles with
+fresh, plausible sensor frames the controller arms by itself on a simulator bus; on a physical
+interface it needs ``arm=True`` (``hil control --arm``). When armed away from the reference's
+start position it ramps in (a smooth step over ``ramp_in_s``) before the trajectory starts.
+Soft stroke limits (``soft_limit_m``) trip ``SOFT_LIMIT`` before the end stops.
+
+The loop never allocates what it can preallocate: the outgoing ``can.Message`` objects are
+reused, records are stores into preallocated memory maps, there is no ``logging`` and no lock.
+What python-can allocates per received frame (a ``can.Message``) cannot be avoided from Python.
+"""
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from hil.frames import ACCEPTED, Dispatcher, FrameCodecs, FrameGuard
+from hil.rt.clocks import Clock
+from hil.rt.jitter import JitterLog, summarize
+from hil.rt.mapped import MappedRecords
+from hil.rt.states import FaultCode, State, Supervisor
+
+__all__ = ["ControlNode", "ControlOptions", "CONTROL_RECORD", "RampIn", "FLAG_ARMED",
+           "FLAG_FIRMWARE", "FLAG_LOCKSTEP", "FLAG_PHYSICAL"]
+
+FLAG_ARMED = 0x01
+FLAG_FIRMWARE = 0x02
+FLAG_LOCKSTEP = 0x04
+FLAG_PHYSICAL = 0x08
+
+#: One record per control cycle: what the controller measured, estimated and commanded.
+CONTROL_RECORD = np.dtype([
+    ("cycle", "<i8"),
+    ("t", "<f8"),              # clock time of the cycle, s since start
+    ("t_ref", "<f8"),          # trajectory time, s (NaN when not RUN)
+    ("y_meas", "<f8"), ("p1", "<f8"), ("p2", "<f8"),      # m, Pa, Pa
+    ("y_est", "<f8"), ("v_est", "<f8"), ("a_est", "<f8"),  # m, m/s, m/s^2
+    ("y_ref", "<f8"), ("v_ref", "<f8"), ("a_ref", "<f8"),  # m, m/s, m/s^2
+    ("u", "<f8"),              # command sent, V
+    ("encoder_counter", "<i2"),  # alive counter of the encoder frame used (-1 none)
+    ("fresh", "u1"),           # 1 if a new encoder frame was used this cycle
+    ("state", "u1"),
+    ("valid", "u1"),
+    ("_pad", "V3"),
+])
+
+
+class RampIn:
+    """A smooth step from the armed position to the reference's start, then the reference.
+
+    Args:
+        trajectory: the reference (``evaluate(t) -> (y, v, a, jerk)``).
+        start_position: measured position at arming (m).
+        ramp_s: duration of the ramp (s); the reference starts after it.
+    """
+
+    def __init__(self, trajectory, start_position: float, ramp_s: float):
+        from hil.trajectory import make_trajectory
+
+        self.trajectory = trajectory
+        self.ramp_s = ramp_s
+        target = trajectory.evaluate(0.0)[0]
+        self._step = make_trajectory("step", initial=start_position, final=target,
+                                     start_time=0.0, rise_time=ramp_s)
+
+    def evaluate(self, t: float):
+        if t < self.ramp_s:
+            return self._step.evaluate(t)
+        return self.trajectory.evaluate(t - self.ramp_s)
+
+    def max_abs_position(self) -> float:
+        return max(self.trajectory.max_abs_position(), self._step.max_abs_position())
+
+
+@dataclass
+class ControlOptions:
+    """Run options of the control node.
+
+    Attributes:
+        duration_s: stop after this long in RUN (trajectory time, s); None = until stopped.
+        arm: arm by itself once the sensor frames are plausible (False: stay disarmed in INIT).
+        arm_after: consecutive cycles with fresh plausible frames needed before arming.
+        arm_timeout_s: give up (STOPPED, error) if not armed after this long (s); None = never.
+        ramp_in_s: ramp duration when armed more than ``ramp_in_threshold_m`` away from the
+            reference's start (s).
+        ramp_in_threshold_m: see above (m).
+        soft_limit_m: |position| beyond this trips SOFT_LIMIT (m); None = off.
+        heartbeat_period_s: heartbeat period (s).
+        bench_heartbeat_timeout_s: no bench heartbeat for this long trips HEARTBEAT_LOST (s);
+            None = off.
+        phase_s: realtime: start the clock this long after the first encoder frame (s); None =
+            start at once.
+        lockstep_timeout_s: lockstep: wall time to wait for the bench's frames before advancing
+            one tick anyway (a stall; lets the timeouts trip).
+        jitter_path, signals_path, summary_path: output files (None = not written).
+        capacity: record slots (default from duration, or 10 minutes).
+        physical: the bus is a physical interface (heartbeat flag, and no automatic arming
+            unless ``arm`` is given explicitly: the caller decides).
+        firmware: the control step is the C firmware's (heartbeat flag).
+    """
+
+    duration_s: float | None = None
+    arm: bool = True
+    arm_after: int = 20
+    arm_timeout_s: float | None = 10.0
+    ramp_in_s: float = 1.0
+    ramp_in_threshold_m: float = 0.5e-3
+    soft_limit_m: float | None = None
+    heartbeat_period_s: float = 0.1
+    bench_heartbeat_timeout_s: float | None = 0.5
+    lockstep_timeout_s: float = 2.0
+    phase_s: float | None = 0.25e-3
+    jitter_path: Path | None = None
+    signals_path: Path | None = None
+    summary_path: Path | None = None
+    capacity: int | None = None
+    physical: bool = False
+    firmware: bool = False
+
+
+class ControlNode:
+    """The controller on a python-can bus.
+
+    Args:
+        bus: an open python-can bus (not closed by the node).
+        codecs: from :func:`hil.frames.load_codecs`.
+        controller: an object with ``step(t, y, p1, p2) -> u`` (V), ``reset()``, and the
+            attributes ``y_est, v_est, a_est, y_ref, v_ref, a_ref`` (``hil.controller.Controller``
+            or the firmware's equivalent).
+        clock: realtime or lockstep clock at the control period.
+        supervisor: watchdog / state machine.
+        options: :class:`ControlOptions`.
+    """
+
+    def __init__(self, bus: can.BusABC, codecs: FrameCodecs, controller, clock: Clock,
+                 supervisor: Supervisor | None = None, options: ControlOptions | None = None):
+        self.bus = bus
+        self.codecs = codecs
+        self.controller = controller
+        self.clock = clock
+        self.supervisor = supervisor or Supervisor()
+        self.options = options or ControlOptions()
+        self.lockstep = clock.simulated
+        self.period_s = clock.period_s
+        self.enc_guard = FrameGuard(codecs.encoder_position)
+        self.prs_guard = FrameGuard(codecs.chamber_pressures)
+        self.bench_hb_guard = FrameGuard(codecs.bench_heartbeat)
+        self.bench_em_guard = FrameGuard(codecs.bench_emergency)
+        self.dispatcher = Dispatcher([self.enc_guard, self.prs_guard, self.bench_hb_guard,
+                                      self.bench_em_guard, FrameGuard(codecs.accelerometer)])
+        self._own_ids = {codecs.valve_command.frame_id, codecs.controller_heartbeat.frame_id,
+                         codecs.controller_emergency.frame_id}
+        self.own_echo = 0
+        self._msg_cmd = codecs.valve_command.new_message()
+        self._msg_hb = codecs.controller_heartbeat.new_message()
+        self._msg_em = codecs.controller_emergency.new_message()
+        self.stop_event = threading.Event()
+        self.rearm_event = threading.Event()
+        # Newest valid sensor values and when a cycle first saw them (clock ns).
+        self.y = math.nan
+        self.p1 = math.nan
+        self.p2 = math.nan
+        self.enc_counter = -1
+        self.enc_timestamp = 0.0
+        self.enc_seen_ns = -1
+        self.prs_seen_ns = -1
+        self._enc_new = False
+        self._prs_new = False
+        self._lock_marker = 0          # lockstep: ticks the last trigger frame asks to advance
+        self._last_prs_raw_counter = -1
+        self.bench_state = -1
+        self.bench_fault = 0
+        self.bench_flags = 0
+        self.bench_hb_seen_ns = -1
+        self.bench_heartbeats = 0
+        self.bench_emergencies: list[dict] = []
+        self.stalls = 0
+        self.u_sent = 0.0
+        self.enable_sent = 0
+        self.commands_sent = 0
+        self.last_command = (0.0, 0)
+        self.arm_ns = -1
+        self.arm_notes: list[dict] = []
+        self.trajectory = getattr(controller, "trajectory", None)
+        self.error: str | None = None
+        self._hb_counter = 0
+        self._cmd_counter = 0
+        self._em_counter = 0
+        self._last_hb_ns = -10 ** 18
+        self._last_hb_state = -1
+        self._plausible_run = 0
+        self.cycles = 0
+        self.jitter: JitterLog | None = None
+        self.records: MappedRecords | None = None
+
+    # -- receiving ----------------------------------------------------------------------------
+    def _handle(self, msg: can.Message, now_ns: int) -> None:
+        arb = msg.arbitration_id
+        if arb in self._own_ids:
+            self.own_echo += 1  # udp_multicast delivers a node's own frames back to it
+            return
+        guard = self.dispatcher.dispatch(msg)
+        if guard is self.enc_guard:
+            self.y, _status, self.enc_counter = self.codecs.encoder_position.unpack(guard.data)
+            self.enc_timestamp = msg.timestamp
+            self._enc_new = True
+        elif guard is self.prs_guard:
+            self.p1, self.p2, _status, _c = self.codecs.chamber_pressures.unpack(guard.data)
+            self._prs_new = True
+        elif guard is self.bench_hb_guard:
+            state, fault, flags, _late, _c = self.codecs.bench_heartbeat.unpack(guard.data)
+            self.bench_state = state
+            self.bench_fault = fault
+            self.bench_flags = flags
+            self.bench_hb_seen_ns = now_ns
+            self.bench_heartbeats += 1
+            if state == State.FAULT:
+                self.supervisor.trip(FaultCode.BENCH_FAULT, now_ns, self.cycles, fault,
+                                     f"bench heartbeat reports FAULT (code {fault})")
+        elif guard is self.bench_em_guard:
+            fault, state, detail, _c = self.codecs.bench_emergency.unpack(guard.data)
+            self.bench_emergencies.append({"t": now_ns * 1e-9, "fault": fault, "detail": detail})
+            self.supervisor.trip(FaultCode.BENCH_FAULT, now_ns, self.cycles, fault,
+                                 f"bench emergency frame (code {fault})")
+
+    def _drain(self, now_ns: int) -> None:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self._handle(msg, now_ns)
+
+    def _wait_lockstep(self) -> int:
+        """Block until the bench's ChamberPressures-ID frame of the next step; ticks to advance.
+
+        Returns 0 for a repeated trigger (a duplicate: answer without advancing), the counter
+        increment for a valid frame (> 1 when steps were lost), 1 otherwise, and 1 after a
+        wall-clock timeout (a stall).
+        """
+        prs_id = self.prs_guard.frame_id
+        deadline = time.monotonic() + self.options.lockstep_timeout_s
+        recv = self.bus.recv
+        while not self.stop_event.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.stalls += 1
+                return 1
+            msg = recv(min(remaining, 0.05))
+            if msg is None:
+                continue
+            now = self.clock.planned_ns + self.clock.period_ns
+            self._handle(msg, now)
+            if msg.arbitration_id == prs_id:
+                data = msg.data
+                if self._prs_new or (len(data) == 8 and self.prs_guard.counter == data[6]
+                                     and self._last_prs_raw_counter >= 0):
+                    raw = data[6]
+                    if self._last_prs_raw_counter < 0:
+                        advance = 1
+                    else:
+                        advance = (raw - self._last_prs_raw_counter) & 0xFF
+                        if advance > 15:
+                            advance = 1
+                    self._last_prs_raw_counter = raw
+                    return advance
+                return 1
+        return 1
+
+    # -- sending ------------------------------------------------------------------------------
+    def _send_command(self, u: float, enable: int) -> None:
+        self.codecs.valve_command.pack_into(self._msg_cmd.data, u, enable,
+                                            self.enc_counter & 0xFF, self._cmd_counter)
+        self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        self.bus.send(self._msg_cmd)
+        self.u_sent = u
+        self.enable_sent = enable
+        self.commands_sent += 1
+
+    def _flags(self) -> int:
+        return ((FLAG_ARMED if self.supervisor.active else 0)
+                | (FLAG_FIRMWARE if self.options.firmware else 0)
+                | (FLAG_LOCKSTEP if self.lockstep else 0)
+                | (FLAG_PHYSICAL if self.options.physical else 0))
+
+    def _heartbeat(self, now_ns: int, force: bool = False) -> None:
+        sup = self.supervisor
+        state = int(sup.state)
+        if not force and state == self._last_hb_state and \
+                now_ns - self._last_hb_ns < self.options.heartbeat_period_s * 1e9:
+            return
+        if state == State.FAULT and self._last_hb_state != State.FAULT:
+            self.codecs.controller_emergency.pack_into(self._msg_em.data, int(sup.fault), state,
+                                                       sup.detail, self._em_counter)
+            self._em_counter = (self._em_counter + 1) & 0xFF
+            self.bus.send(self._msg_em)
+        self._last_hb_state = state
+        self._last_hb_ns = now_ns
+        fault = int(sup.fault) if state == State.FAULT else 0
+        self.codecs.controller_heartbeat.pack_into(self._msg_hb.data, state, fault, self._flags(),
+                                                   min(self.clock.missed, 0xFFFF),
+                                                   self._hb_counter)
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        self.bus.send(self._msg_hb)
+
+    # -- arming -------------------------------------------------------------------------------
+    def _arm(self, now_ns: int, reason: str) -> None:
+        """(Re)start the reference at ``now_ns`` from the measured position (ramp-in if away)."""
+        ctrl = self.controller
+        ctrl.reset()
+        traj = self.trajectory
+        if traj is not None:
+            start = traj.evaluate(0.0)[0]
+            if abs(self.y - start) > self.options.ramp_in_threshold_m:
+                ctrl.trajectory = RampIn(traj, self.y, self.options.ramp_in_s)
+                reason += (f": ramping in from {self.y * 1e3:.2f} mm to {start * 1e3:.2f} mm "
+                           f"over {self.options.ramp_in_s:g} s")
+            else:
+                ctrl.trajectory = traj
+        self.arm_ns = now_ns
+        self.arm_notes.append({"t": now_ns * 1e-9, "note": reason})
+
+    def _phase_lock(self) -> None:
+        """Realtime: start the clock ``phase_s`` after an encoder frame arrives.
+
+        Both nodes run free on 1 ms clocks; starting just after the bench's frames keeps the
+        sample age near ``phase_s`` instead of up to a whole period (the CAN equivalent of a
+        SYNC-driven loop). On one machine the two clocks do not drift; against a physical bench
+        the phase slides slowly with the oscillators' difference.
+        """
+        deadline = time.monotonic() + (self.options.arm_timeout_s or 10.0)
+        while not self.stop_event.is_set() and time.monotonic() < deadline:
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            self._handle(msg, time.monotonic_ns())
+            if self._enc_new:
+                time.sleep(self.options.phase_s)
+                return
+
+    def _plausible(self, y: float, p1: float, p2: float) -> bool:
+        c = self.supervisor.config
+        soft = self.options.soft_limit_m
+        return (c.position_min_m <= y <= c.position_max_m
+                and c.pressure_min_pa <= p1 <= c.pressure_max_pa
+                and c.pressure_min_pa <= p2 <= c.pressure_max_pa
+                and (soft is None or -soft < y < soft))
+
+    # -- the loop -----------------------------------------------------------------------------
+    def _capacity(self) -> int:
+        if self.options.capacity:
+            return self.options.capacity
+        extra = (self.options.arm_timeout_s or 10.0) + 10.0
+        seconds = (self.options.duration_s + extra) if self.options.duration_s else 600.0
+        return int(seconds / self.period_s) + 16
+
+    def run(self) -> dict:
+        """Run until stopped (``stop_event``), ``duration_s`` of RUN, or an arming timeout.
+
+        The last command sent is always 0 V with ``Enable = 0``; the logs are closed (flushed)
+        and the summary returned (and written to ``options.summary_path``).
+        """
+        opts = self.options
+        cap = self._capacity()
+        if opts.jitter_path is not None:
+            self.jitter = JitterLog(opts.jitter_path, cap, self.period_s)
+        if opts.signals_path is not None:
+            self.records = MappedRecords(opts.signals_path, CONTROL_RECORD, cap)
+        try:
+            self._loop()
+        finally:
+            self._finish()
+        summary = self.summary()
+        if opts.summary_path is not None:
+            Path(opts.summary_path).write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        return summary
+
+    def _loop(self) -> None:
+        opts = self.options
+        sup = self.supervisor
+        ctrl = self.controller
+        clock = self.clock
+        jitter = self.jitter
+        rec = self.records.views if self.records is not None else None
+        cap = self.records.capacity if self.records is not None else 1
+        lockstep = self.lockstep
+        period_ns = clock.period_ns
+        monotonic_ns = time.monotonic_ns
+        perf_ns = time.perf_counter_ns
+        time_ns = time.time_ns
+        stop = self.stop_event
+        soft = opts.soft_limit_m
+        duration_ns = int(opts.duration_s * 1e9) if opts.duration_s else None
+        arm_timeout_ns = int(opts.arm_timeout_s * 1e9) if opts.arm_timeout_s else None
+        hb_timeout_ns = (int(opts.bench_heartbeat_timeout_s * 1e9)
+                         if opts.bench_heartbeat_timeout_s else None)
+        if not lockstep and opts.phase_s is not None:
+            self._phase_lock()
+        t0 = clock.start()
+        self._heartbeat(t0, force=True)
+        last_tick = 0
+        cycle = 0
+        while not stop.is_set():
+            if lockstep:
+                advance = self._wait_lockstep()
+                if stop.is_set():
+                    break
+                if advance == 0:
+                    # A repeated trigger frame: answer it (the bench counts its frames) without
+                    # stepping the differentiator twice at the same instant.
+                    self._send_command(self.u_sent, self.enable_sent)
+                    continue
+                for _ in range(advance - 1):
+                    clock.wait()
+                wake = clock.wait()
+                skipped = advance - 1
+            else:
+                wake = clock.wait()
+                skipped = clock.tick - last_tick - 1
+                last_tick = clock.tick
+                self._drain(wake)
+            c0 = perf_ns()
+            if self._enc_new:
+                self._enc_new = False
+                self.enc_seen_ns = wake
+                fresh = 1
+            else:
+                fresh = 0
+            if self._prs_new:
+                self._prs_new = False
+                self.prs_seen_ns = wake
+            y, p1, p2 = self.y, self.p1, self.p2
+            prev = sup.state
+            if prev == State.INIT:
+                self._plausible_run = (self._plausible_run + 1
+                                       if fresh and self.prs_seen_ns == wake
+                                       and self._plausible(y, p1, p2) else 0)
+                if opts.arm and self._plausible_run >= opts.arm_after:
+                    sup.arm(wake, cycle, "armed after plausible sensor frames")
+                elif arm_timeout_ns is not None and wake - t0 > arm_timeout_ns:
+                    self.error = ("not armed within the arming timeout: "
+                                  + ("no plausible sensor frames" if opts.arm else
+                                     "arming not requested (--arm)"))
+                    break
+            elif prev == State.FAULT and self.rearm_event.is_set():
+                self.rearm_event.clear()
+                sup.rearm(wake, cycle, "re-armed by the operator")
+            active = (sup.check(wake, cycle, self.enc_seen_ns, self.prs_seen_ns, y, p1, p2)
+                      if sup.state != State.INIT else False)
+            if active and prev != State.RUN:
+                self._arm(wake, "armed")  # armed, re-armed or auto-recovered: (re)start reference
+            if active and soft is not None and (y > soft or y < -soft):
+                sup.trip(FaultCode.SOFT_LIMIT, wake, cycle, int(min(abs(y), 6.5) * 1e4),
+                         f"position {y * 1e3:.2f} mm beyond the soft limit {soft * 1e3:.1f} mm")
+                active = False
+            if active and hb_timeout_ns is not None and self.bench_hb_seen_ns >= 0 and \
+                    wake - self.bench_hb_seen_ns > hb_timeout_ns:
+                sup.trip(FaultCode.HEARTBEAT_LOST, wake, cycle,
+                         (wake - self.bench_hb_seen_ns) // 1_000_000, "bench heartbeat lost")
+                active = False
+            t_ref = (wake - self.arm_ns) * 1e-9 if active else math.nan
+            if active:
+                u = sup.output(ctrl.step(t_ref, y, p1, p2), wake, cycle)
+            else:
+                u = 0.0
+            enable = 1 if sup.active else 0
+            if not enable:
+                u = 0.0
+            self._send_command(u, enable)
+            send = monotonic_ns()
+            c1 = perf_ns()
+            late = (not lockstep) and send > clock.planned_ns + period_ns
+            if not lockstep:
+                sup.deadline(wake, cycle, late)
+            self._heartbeat(wake)
+            if jitter is not None:
+                if fresh:
+                    age = (time_ns() - int(self.enc_timestamp * 1e9)) if not lockstep else 0
+                else:
+                    age = wake - self.enc_seen_ns if self.enc_seen_ns >= 0 else -1
+                jitter.record(cycle, clock.tick, clock.planned_ns, wake, c1 - c0,
+                              send if not lockstep else wake, age, self.enc_counter, skipped,
+                              1 if late else 0, int(sup.state))
+            if rec is not None:
+                i = cycle % cap
+                rec["valid"][i] = 0
+                rec["cycle"][i] = cycle
+                rec["t"][i] = (wake - t0) * 1e-9
+                rec["t_ref"][i] = t_ref
+                rec["y_meas"][i] = y
+                rec["p1"][i] = p1
+                rec["p2"][i] = p2
+                rec["y_est"][i] = ctrl.y_est
+                rec["v_est"][i] = ctrl.v_est
+                rec["a_est"][i] = ctrl.a_est
+                rec["y_ref"][i] = ctrl.y_ref
+                rec["v_ref"][i] = ctrl.v_ref
+                rec["a_ref"][i] = ctrl.a_ref
+                rec["u"][i] = u
+                rec["encoder_counter"][i] = self.enc_counter
+                rec["fresh"][i] = fresh
+                rec["state"][i] = int(sup.state)
+                rec["valid"][i] = 1
+            cycle += 1
+            self.cycles = cycle
+            if duration_ns is not None and self.arm_ns >= 0 and \
+                    wake - self.arm_ns >= duration_ns - period_ns // 2:
+                break
+
+    def _finish(self) -> None:
+        """STOPPED: a last 0 V / Enable = 0 command, a STOPPED heartbeat, logs closed."""
+        now = self.clock.now_ns()
+        self.supervisor.stop(now, self.cycles, "stopped" if not self.error else self.error)
+        try:
+            self._send_command(0.0, 0)
+            self._heartbeat(now, force=True)
+        except can.CanError as exc:
+            self.error = (self.error or "") + f" (final 0 V command not sent: {exc})"
+        self.last_command = (self.u_sent, self.enable_sent)
+        if self.jitter is not None:
+            self.jitter.close()
+        if self.records is not None:
+            self.records.close()
+
+    def summary(self) -> dict:
+        """Timing summary, rejects by reason, watchdog events, last command (for the report)."""
+        from hil.rt.jitter import load
+
+        timing = None
+        if self.options.jitter_path is not None and Path(self.options.jitter_path).exists():
+            timing = summarize(load(self.options.jitter_path), self.period_s, self.lockstep)
+        return {
+            "cycles": self.cycles,
+            "clock": self.clock.name,
+            "state": self.supervisor.state.name,
+            "supervisor": self.supervisor.summary(),
+            "timing": timing,
+            "frames": self.dispatcher.counts(),
+            "rejects_by_reason": self.dispatcher.rejects_by_reason(),
+            "own_echo": self.own_echo,
+            "commands_sent": self.commands_sent,
+            "last_command_v": self.last_command[0],
+            "last_enable": self.last_command[1],
+            "bench_heartbeats": self.bench_heartbeats,
+            "bench_emergencies": self.bench_emergencies,
+            "lockstep_stalls": self.stalls,
+            "arming": self.arm_notes,
+            "skipped_ticks": self.clock.missed,
+            "error": self.error,
+        }
