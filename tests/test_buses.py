@@ -233,6 +233,35 @@ def test_frame_round_trip_over_the_virtual_bus_with_filters(clean_can_config):
         controller.shutdown()
 
 
+def test_socketcan_round_trip_with_kernel_filters_and_receive_buffer(clean_can_config):
+    """On a kernel with vcan0 (e.g. tools/vcan_vm.py): the default plan, kernel filters, buffer."""
+    status = buses.vcan_status()
+    if not status.usable:
+        pytest.skip(f"vcan0 is not usable here: {status.short_reason()}")
+    plan = buses.select_bus()
+    assert plan.describe() == "socketcan:vcan0" and plan.source == "default"
+    enc = CODECS.encoder_position
+    with buses.open_bus(plan) as bench, \
+            buses.open_bus(plan, can_filters=buses.can_filters_for([enc.frame_id]),
+                           receive_buffer_bytes=1 << 20) as controller:
+        granted = controller.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        assert granted >= 1 << 20
+        msg = enc.new_message()
+        for counter in range(5):
+            bench.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+            enc.pack_into(msg.data, 0.001 * counter, 1, counter)
+            bench.send(msg)
+        guard = FrameGuard(enc)
+        disp = Dispatcher([guard])
+        got = []
+        while (rx := controller.recv(timeout=0.5)) is not None:
+            if disp.dispatch(rx) is guard:
+                got.append(enc.unpack(guard.data)[0])
+            assert rx.timestamp > 1e9          # kernel receive timestamps on the time.time() clock
+        assert got == pytest.approx([0.001 * c for c in range(5)], abs=0.5e-7)
+        assert disp.unknown_id == 0            # 0x123 never reached Python: kernel filter
+
+
 RECEIVER = textwrap.dedent(r"""
     import json, subprocess, sys, time
     from hil import buses
@@ -341,6 +370,23 @@ def test_vcan_status_json_matches_detection():
     assert report["af_can"] == status.af_can and report["exists"] == status.exists
     assert result.exit_code == (0 if status.usable else 1)
     assert report["hil_run_would_use"] == buses.select_bus().describe()
+
+
+def test_vcan_up_creates_an_interface_where_the_kernel_allows():
+    """Runs on a kernel with vcan as root (tools/vcan_vm.py); creates and deletes a test link."""
+    if not buses.af_can_available()[0] or os.geteuid() != 0:
+        pytest.skip("needs a kernel with SocketCAN and root")
+    name = "vcanhiltest"
+    try:
+        result = CliRunner().invoke(cli.cli, ["vcan", "up", "--channel", name, "--json"])
+        assert result.exit_code == 0, result.output
+        report = json.loads(result.output)
+        assert report["usable"] and report["status"]["kind"] == "vcan"
+        assert buses.vcan_status(name).usable
+        again = CliRunner().invoke(cli.cli, ["vcan", "status", "--channel", name])
+        assert again.exit_code == 0 and f"{name}: present, up" in again.output
+    finally:
+        subprocess.run(["ip", "link", "del", "dev", name], capture_output=True)
 
 
 def test_vcan_up_explains_why_not_where_the_kernel_has_no_can():
