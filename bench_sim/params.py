@@ -126,7 +126,7 @@ class BenchParams:
         area: annulus area S = pi/4 (D^2 - d^2), m^2.
         v01, v02: chamber volumes at mid stroke, V_0j = V_Mj + S l/2, m^3 (eq. 52).
         valve_gain: k in Q = k C* u G(dp), m^3/s per (V sqrt(Pa)), from the rated flow at the
-            rated drop (half of it per land): k = Q_N / (u_N sqrt(dp_N / 2)).
+            rated drop (half of it per land): k = Q_N / (u_N G(dp_N / 2)), G of bench_sim.model.
         half_stroke: l/2, m.
     """
 
@@ -176,8 +176,11 @@ class BenchParams:
         object.__setattr__(self, "half_stroke", half)
         object.__setattr__(self, "v01", self.dead_volume_1 + area * half)
         object.__setattr__(self, "v02", self.dead_volume_2 + area * half)
-        object.__setattr__(self, "valve_gain", self.rated_flow / (
-            self.rated_voltage * math.sqrt(0.5 * self.rated_pressure_drop)))
+        # k from the rated point through the model's own orifice function G, so that the valve
+        # passes exactly the rated flow at the rated drop (half of it per land).
+        dp_land = 0.5 * self.rated_pressure_drop
+        g_rated = dp_land / math.sqrt(math.sqrt(dp_land ** 2 + self.laminar_pressure_drop ** 2))
+        object.__setattr__(self, "valve_gain", self.rated_flow / (self.rated_voltage * g_rated))
 
     @property
     def n_states(self) -> int:

@@ -1,0 +1,62 @@
+"""Closed loop in simulation: the paper's test 1 bound, determinism, sanity of the signals."""
+import numpy as np
+import pytest
+
+from bench_sim.params import load_bench_params
+from hil.controller import load_controller_config
+from hil.simulation import SIGNALS, run_scenario
+
+BENCH = load_bench_params()
+CFG = load_controller_config(half_stroke=BENCH.half_stroke)
+
+
+@pytest.mark.parametrize("diff", ["2od", "n2od"])
+def test_test1_position_error_below_quarter_millimetre(diff):
+    """Paper test 1 (+-30 mm, 0.5 Hz) at the paper's gains (c = 400; 2OD 18, 15, 8; N2OD
+    K0 = 25, K1 = 35 with the dynamic gains started at the 2OD gains, configs/controller.toml),
+    encoder quantisation (1 um) and pressure noise (0.1 bar) on: max error after 1 s <= 0.25 mm."""
+    result = run_scenario(BENCH, CFG, "test1", diff, duration=3.0)
+    crit = result.criteria(1.0)
+    assert crit["max_position_error"] <= 0.25e-3, crit
+    assert crit["faults"] == 0 and crit["end_stop_samples"] == 0
+    assert result.info["pressure_clamps"] == 0
+    # it really tracked: the reference moved +-30 mm and the rod followed it
+    assert np.ptp(result["y"]) > 0.055
+    # estimates near the truth (velocity within 1 cm/s)
+    assert crit["max_velocity_estimation_error"] < 0.01
+
+
+def test_n2od_with_zero_initial_dynamic_gains_is_unstable_at_start_up():
+    """The paper's literal initialisation (dynamic gains at 0) with c = 400: the linear part of
+    N2OD (a ~30 rad/s observer) is too slow for the 400 rad/s loop: the error grows to the
+    amplitude and the valve saturates. docs/controller.md discusses it."""
+    result = run_scenario(BENCH, CFG, "test1", "n2od", duration=2.0, lambda_init=(0.0, 0.0, 0.0))
+    crit = result.criteria(1.0)
+    assert crit["max_position_error"] > 5e-3
+    assert crit["max_abs_command"] == 10.0
+
+
+def test_simulation_is_deterministic():
+    a = run_scenario(BENCH, CFG, "test2", "n2od", duration=0.5, seed=11)
+    b = run_scenario(BENCH, CFG, "test2", "n2od", duration=0.5, seed=11)
+    c = run_scenario(BENCH, CFG, "test2", "n2od", duration=0.5, seed=12)
+    for name in SIGNALS:
+        np.testing.assert_array_equal(a[name], b[name])
+    assert not np.array_equal(a["p1_meas"], c["p1_meas"])  # the seed does reach the noise
+
+
+def test_signals_are_consistent_and_saved(tmp_path):
+    result = run_scenario(BENCH, CFG, "test2", "2od", duration=0.4)
+    s = result.signals
+    n = len(s["t"])
+    assert n == 400 and all(len(s[name]) == n for name in SIGNALS)
+    assert np.all(np.abs(s["u"]) <= 10.0)
+    assert np.all(np.abs(s["y_meas"] - s["y"]) <= 0.5e-6 + 1e-12)  # encoder quantisation
+    npz = np.load(result.save_npz(tmp_path / "run.npz"))
+    np.testing.assert_array_equal(npz["u"], s["u"])
+    csv = result.save_csv(tmp_path / "run.csv")
+    header = csv.read_text().splitlines()[0]
+    assert header.startswith("t [s],y [m],v [m/s]")
+    table = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert table.shape == (n, len(SIGNALS))
+    assert np.allclose(table[:, SIGNALS.index("p1")], s["p1"], rtol=1e-8)
