@@ -30,6 +30,9 @@ Choosing the interface (:func:`select_bus`):
    and ``virtual`` are test aids, not a CAN bus (no arbitration, no bit timing, no error frames,
    no bus load).
 
+udp_multicast delivers a node's own frames back to it; pass ``can_filters`` (from
+:func:`can_filters_for`) with the IDs the node receives and python-can drops the echoes.
+
 Safety: :func:`open_bus` refuses ``udp_multicast`` outside a private network namespace (multicast
 would leave through the machine's network interfaces) unless ``HIL_ALLOW_MULTICAST=1`` is set.
 """
