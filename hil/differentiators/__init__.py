@@ -205,7 +205,8 @@ def make(name: str, dt: float, **gains) -> Differentiator:
 
 
 def differentiate(name_or_differentiator: str | Differentiator, signal: Sequence[float],
-                  dt: float | None = None, **gains) -> np.ndarray:
+                  dt: float | None = None, *, progress: Callable[[int], object] | None = None,
+                  **gains) -> np.ndarray:
     """Run a differentiator over a whole signal, offline.
 
     Exactly the numbers of stepping the same online object sample by sample, from a fresh state:
@@ -216,6 +217,8 @@ def differentiate(name_or_differentiator: str | Differentiator, signal: Sequence
             differentiator object, which is reset and then stepped.
         signal: 1-D sequence of samples, spaced by ``dt``.
         dt: sampling period (s) when a name is given.
+        progress: optional callable, called with the number of samples done since the last call
+            (every 65536 samples and at the end), e.g. a progress bar's ``update``.
         **gains: gain keywords when a name is given.
 
     Returns:
@@ -244,5 +247,14 @@ def differentiate(name_or_differentiator: str | Differentiator, signal: Sequence
             f"signal sample {int(bad[0])} is {values[bad[0]]!r}: every sample must be finite "
             f"({bad.size} non-finite sample(s))")
     step = diff.step
-    rows = [step(f) for f in values.tolist()]
+    samples = values.tolist()
+    if progress is None:
+        rows = [step(f) for f in samples]
+    else:
+        rows = []
+        chunk = 65536
+        for start in range(0, len(samples), chunk):
+            part = samples[start:start + chunk]
+            rows.extend([step(f) for f in part])
+            progress(len(part))
     return np.array(rows, dtype=float).reshape(values.size, diff.order + 1)
