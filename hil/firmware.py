@@ -21,7 +21,9 @@ from pathlib import Path
 from hil.errors import UserInputError
 from hil.paths import FIRMWARE
 
-__all__ = ["PRECISIONS", "library_path", "build", "load", "FirmwareFrames", "FirmwareGuard"]
+__all__ = ["PRECISIONS", "library_path", "build", "load", "FirmwareFrames", "FirmwareGuard",
+           "FirmwareDifferentiator", "FirmwareTrajectory", "FirmwareController",
+           "FirmwareSupervisor", "law_vector", "CONTROLLER_OUTPUTS", "CYCLE_OUTPUTS"]
 
 #: precision name -> shared library file name under firmware_ref/build/
 PRECISIONS = {"double": "libhilfw.so", "single": "libhilfw_f32.so"}
@@ -118,7 +120,43 @@ def load(precision: str = "double", build_if_needed: bool = True) -> ctypes.CDLL
 def _declare(lib: ctypes.CDLL) -> None:
     """argtypes/restype of every exported function (a wrong call then fails loudly)."""
     u8, u32, i32 = ctypes.c_uint8, ctypes.c_uint32, ctypes.c_int
+    vp, dp, i64p = ctypes.c_void_p, _c_double_p, ctypes.POINTER(ctypes.c_int64)
+    d, b, size = ctypes.c_double, ctypes.c_bool, ctypes.c_size_t
     sigs = {
+        "hilfw_precision": (ctypes.c_char_p, []),
+        "hilfw_diff_sizeof": (size, []), "hilfw_traj_sizeof": (size, []),
+        "hilfw_ctl_sizeof": (size, []), "hilfw_sup_sizeof": (size, []),
+        "hilfw_diff_init_st": (b, [vp, d, d, d, b]),
+        "hilfw_diff_init_levant": (b, [vp, d, i32, dp]),
+        "hilfw_diff_init_2od": (b, [vp, d, d, d, d]),
+        "hilfw_diff_init_n1od": (b, [vp, d, d, dp, d, dp]),
+        "hilfw_diff_init_n2od": (b, [vp, d, d, d, dp, d, dp]),
+        "hilfw_diff_init_cascade": (b, [vp, vp, vp]),
+        "hilfw_diff_reset": (None, [vp]),
+        "hilfw_diff_set_output": (None, [vp, b]),
+        "hilfw_diff_get_order": (i32, [vp]),
+        "hilfw_diff_get_dynamic_gains": (None, [vp, dp]),
+        "hilfw_diff_run": (size, [vp, dp, size, dp]),
+        "hilfw_traj_constant": (None, [vp, d]),
+        "hilfw_traj_sine": (b, [vp, d, d, d, d, d]),
+        "hilfw_traj_multisine": (b, [vp, i32, dp, dp, dp, d, d]),
+        "hilfw_traj_step": (b, [vp, d, d, d, d]),
+        "hilfw_traj_steps": (b, [vp, i32, dp, dp, d]),
+        "hilfw_traj_run": (None, [vp, dp, size, dp]),
+        "hilfw_law_run": (None, [dp, dp, size, dp]),
+        "hilfw_ctl_init_d": (b, [vp, dp, vp, vp, d]),
+        "hilfw_ctl_reset": (None, [vp]),
+        "hilfw_ctl_step_d": (d, [vp, d, d, d, d]),
+        "hilfw_ctl_outputs": (None, [vp, dp]),
+        "hilfw_ctl_fault_count": (u32, [vp]),
+        "hilfw_ctl_run": (None, [vp, dp, size, dp]),
+        "hilfw_sup_init_d": (None, [vp, dp]),
+        "hilfw_sup_status": (None, [vp, i64p]),
+        "hilfw_sup_arm": (b, [vp, ctypes.c_int64, ctypes.c_int64]),
+        "hilfw_sup_rearm": (b, [vp, ctypes.c_int64, ctypes.c_int64]),
+        "hilfw_sup_trip": (b, [vp, i32, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]),
+        "hilfw_sup_stop": (None, [vp, ctypes.c_int64, ctypes.c_int64]),
+        "hilfw_cycle_run": (None, [vp, vp, i64p, dp, size, dp]),
         "hilfw_crc8": (u8, [_c_uint8_p, ctypes.c_size_t]),
         "hilfw_frame_crc": (u8, [u32, _c_uint8_p]),
         "hilfw_frame_signal_count": (i32, [u32]),
@@ -219,3 +257,357 @@ class FirmwareGuard:
         """Counters: 9 by reason code (hil.frames.REASONS order), then lost, skips, resyncs."""
         self.lib.hilfw_guard_counts(self._state, self._counts)
         return list(self._counts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Control: differentiators, trajectories, the law, the controller, the supervisor
+# ---------------------------------------------------------------------------------------------
+
+def _opaque(nbytes: int):
+    """An 8-byte aligned, zeroed buffer of at least ``nbytes`` for an opaque C struct."""
+    return (ctypes.c_double * ((nbytes + 7) // 8))()
+
+
+def _doubles(values) -> ctypes.Array:
+    values = [float(v) for v in values]
+    return (ctypes.c_double * max(1, len(values)))(*values)
+
+
+def _as_c(array, dtype=None):
+    """A C-contiguous numpy array and a ctypes pointer to its data."""
+    import numpy as np
+
+    a = np.ascontiguousarray(array, dtype=np.float64 if dtype is None else dtype)
+    ptype = _c_double_p if a.dtype == np.float64 else ctypes.POINTER(ctypes.c_int64)
+    return a, a.ctypes.data_as(ptype)
+
+
+class FirmwareDifferentiator:
+    """The firmware's differentiator, built to match one :mod:`hil.differentiators` object.
+
+    Use :meth:`from_python` with an object from ``hil.differentiators.make(...)`` (which validates
+    the settings), or :meth:`make` with the same arguments as ``make``. ``step(f)`` returns the
+    estimates tuple like the Python object; ``run(samples)`` does a whole array in one C call.
+
+    Raises:
+        UserInputError: the algorithm has no firmware version (only the explicit/implicit ST,
+            Levant 1..5, 2OD, N1OD, N2OD and their cascades exist).
+    """
+
+    def __init__(self, state, lib: ctypes.CDLL, name: str, order: int, lead: float):
+        self._state = state
+        self.lib = lib
+        self.name = name
+        self.order = order
+        self.lead = lead
+        self._out = (ctypes.c_double * (order + 1))()
+        self._one = (ctypes.c_double * 1)()
+        self._gains = (ctypes.c_double * 3)()
+
+    @classmethod
+    def make(cls, name: str, dt: float, precision: str = "double", **gains):
+        """Like ``hil.differentiators.make(name, dt, **gains)``, in C."""
+        from hil.differentiators import make
+
+        return cls.from_python(make(name, dt, **gains), precision)
+
+    @classmethod
+    def from_python(cls, diff, precision: str = "double") -> "FirmwareDifferentiator":
+        """The C twin of a Python differentiator object (its settings, freshly reset)."""
+        lib = load(precision)
+        state = _opaque(lib.hilfw_diff_sizeof())
+        _init_diff(lib, state, diff)
+        lead = float(diff.lead)
+        return cls(state, lib, diff.name, int(lib.hilfw_diff_get_order(state)), lead)
+
+    def reset(self) -> None:
+        """Start again (the next sample initialises the estimate of f)."""
+        self.lib.hilfw_diff_reset(self._state)
+
+    def step(self, f: float) -> tuple[float, ...]:
+        """One sample; returns (f, f', ...) like the Python ``step`` (ValueError if not finite)."""
+        self._one[0] = f
+        if self.lib.hilfw_diff_run(self._state, self._one, 1, self._out) != 1:
+            raise ValueError(f"differentiator sample must be finite, got {f!r}")
+        return tuple(self._out)
+
+    def run(self, samples):
+        """Step over an array; returns an (N, order + 1) float64 array.
+
+        Raises:
+            ValueError: a sample is not finite (the rows before it were consumed).
+        """
+        import numpy as np
+
+        f, fp = _as_c(samples)
+        out = np.empty((f.size, self.order + 1))
+        done = self.lib.hilfw_diff_run(self._state, fp, f.size, out.ctypes.data_as(_c_double_p))
+        if done != f.size:
+            raise ValueError(f"sample {done} is not finite: {f[done]!r}")
+        return out
+
+    @property
+    def dynamic_gains(self) -> tuple[float, float, float]:
+        """(lambda0_hat, lambda1_hat, lambda2_hat); NaN for gains the algorithm does not have."""
+        self.lib.hilfw_diff_get_dynamic_gains(self._state, self._gains)
+        return tuple(self._gains)
+
+
+def _init_diff(lib, state, diff) -> None:
+    """Initialise the C struct ``state`` from a Python differentiator object."""
+    from hil.differentiators.cascade import Cascade
+    from hil.differentiators.dynamic import N1OD, N2OD
+    from hil.differentiators.levant import (ImplicitSuperTwisting, Levant, SecondOrder,
+                                            SuperTwisting)
+
+    dt = diff.dt
+    if isinstance(diff, Cascade):
+        first = _opaque(lib.hilfw_diff_sizeof())
+        second = _opaque(lib.hilfw_diff_sizeof())
+        _init_diff(lib, first, diff.first)
+        _init_diff(lib, second, diff.second)
+        ok = lib.hilfw_diff_init_cascade(state, first, second)
+    elif isinstance(diff, ImplicitSuperTwisting):
+        ok = lib.hilfw_diff_init_st(state, dt, *diff.lambdas, True)
+    elif isinstance(diff, SuperTwisting):
+        ok = lib.hilfw_diff_init_st(state, dt, *diff.lambdas, False)
+    elif isinstance(diff, SecondOrder):
+        ok = lib.hilfw_diff_init_2od(state, dt, *diff.lambdas)
+    elif isinstance(diff, Levant):
+        ok = lib.hilfw_diff_init_levant(state, dt, diff.order, _doubles(diff.lambdas))
+    elif isinstance(diff, (N1OD, N2OD)):
+        init = _doubles(diff.lambda_init)
+        period = 0.0 if diff.reset_period is None else diff.reset_period
+        cap = None if diff.lambda_max is None else _doubles(diff.lambda_max)
+        if isinstance(diff, N2OD):
+            ok = lib.hilfw_diff_init_n2od(state, dt, diff.k0, diff.k1, init, period, cap)
+        else:
+            ok = lib.hilfw_diff_init_n1od(state, dt, diff.k0, init, period, cap)
+    else:
+        raise UserInputError(f"differentiator {getattr(diff, 'name', diff)!r} has no firmware "
+                             "version (firmware_ref has st, levant, 2od, n1od, n2od, cascades)")
+    if not ok:
+        raise UserInputError(f"the firmware rejected the settings of {diff!r}")
+    output = getattr(diff, "output", None)
+    if output is not None and not isinstance(diff, Cascade):
+        lib.hilfw_diff_set_output(state, output == "rate")
+
+
+class FirmwareTrajectory:
+    """The firmware's reference, built from a :mod:`hil.trajectory` object."""
+
+    def __init__(self, trajectory, precision: str = "double"):
+        from hil import trajectory as T
+
+        self.lib = lib = load(precision)
+        self._state = st = _opaque(lib.hilfw_traj_sizeof())
+        tr = trajectory
+        if isinstance(tr, T.Sine):
+            ok = lib.hilfw_traj_sine(st, tr.amplitude, tr.frequency, tr.ramp_time, tr.offset,
+                                     tr.phase)
+        elif isinstance(tr, T.MultiSine):
+            ok = len(tr.amplitudes) <= 8 and lib.hilfw_traj_multisine(
+                st, len(tr.amplitudes), _doubles(tr.amplitudes), _doubles(tr.frequencies),
+                _doubles(tr.phases), tr.ramp_time, tr.offset)
+        elif isinstance(tr, T.Steps):
+            ok = len(tr.levels) <= 17 and lib.hilfw_traj_steps(
+                st, len(tr.levels), _doubles(tr.levels), _doubles(tr.times), tr.rise_time)
+        elif isinstance(tr, T.Step):
+            ok = lib.hilfw_traj_step(st, tr.initial, tr.final, tr.start_time, tr.rise_time)
+        elif isinstance(tr, T.Constant):
+            lib.hilfw_traj_constant(st, tr.position)
+            ok = True
+        else:
+            raise UserInputError(f"trajectory kind {getattr(tr, 'kind', tr)!r} has no firmware "
+                                 "version (sine, multisine <= 8 terms, step, steps <= 17 levels, "
+                                 "constant)")
+        if not ok:
+            raise UserInputError(f"the firmware rejected the trajectory {tr!r} (too many terms "
+                                 "or levels, or a non-finite setting)")
+
+    def run(self, times):
+        """(N, 4) array of (y, v, a, jerk) at the given times (s)."""
+        import numpy as np
+
+        t, tp = _as_c(times)
+        out = np.empty((t.size, 4))
+        self.lib.hilfw_traj_run(self._state, tp, t.size, out.ctypes.data_as(_c_double_p))
+        return out
+
+
+#: hil.backstepping.LawParams fields, in the order of the firmware's 16-double law vector.
+LAW_FIELDS = ("c1", "c2", "c3", "u_max", "area", "mass", "bulk_modulus", "viscous",
+              "supply_pressure", "tank_pressure", "v01", "v02", "k1", "k2",
+              "laminar_pressure_drop", "v_min")
+
+
+def law_vector(law) -> ctypes.Array:
+    """The 16 doubles of a :class:`hil.backstepping.LawParams` for the firmware."""
+    return _doubles(getattr(law, name) for name in LAW_FIELDS)
+
+
+#: Names of the controller outputs (hilfw_ctl_outputs order); the Controller attributes.
+CONTROLLER_OUTPUTS = ("u", "u_unsat", "y_est", "v_est", "a_est", "y_ref", "v_ref", "a_ref",
+                      "j_ref", "e1", "fault", "saturated", "lambda0", "lambda1", "lambda2")
+#: Names of the columns of :meth:`FirmwareController.run_cycles`.
+CYCLE_OUTPUTS = ("u_sent", "state", "fault_code", "detail") + CONTROLLER_OUTPUTS
+
+
+class FirmwareController:
+    """The C controller with the step API of :class:`hil.controller.Controller`.
+
+    ``step(t, y_meas, p1_meas, p2_meas) -> u`` (V) runs the firmware's control step (the
+    differentiator, the reference, the law and its guards, all in C); afterwards the same
+    attributes as the Python controller are readable: ``u``, ``u_unsat``, ``y_est``, ``v_est``,
+    ``a_est``, ``y_ref``, ``v_ref``, ``a_ref``, ``j_ref``, ``e1``, ``fault``, ``saturated``,
+    ``fault_count``, and ``differentiator`` (with ``lead`` and ``dynamic_gains``).
+
+    Args:
+        law: :class:`hil.backstepping.LawParams`.
+        differentiator: a ``hil.differentiators`` object (order 2) whose settings the C one takes.
+        trajectory: a ``hil.trajectory`` object.
+        period: control period, s.
+        precision: "double" (default) or "single".
+    """
+
+    firmware = True
+
+    def __init__(self, law, differentiator, trajectory, period: float = 0.001,
+                 precision: str = "double"):
+        if getattr(differentiator, "order", 2) < 2:
+            raise UserInputError(f"the backstepping law needs a 2nd-order differentiator, got "
+                                 f"{differentiator!r}")
+        self.lib = lib = load(precision)
+        self.precision = precision
+        self.law = law
+        self.trajectory = trajectory
+        self.period = float(period)
+        self.differentiator = FirmwareDifferentiator.from_python(differentiator, precision)
+        self._traj = FirmwareTrajectory(trajectory, precision)
+        self._state = _opaque(lib.hilfw_ctl_sizeof())
+        if not lib.hilfw_ctl_init_d(self._state, law_vector(law), self.differentiator._state,
+                                    self._traj._state, self.period):
+            raise UserInputError("the firmware rejected the controller settings")
+        self._out = (ctypes.c_double * len(CONTROLLER_OUTPUTS))()
+        self._step = lib.hilfw_ctl_step_d
+        self._outputs = lib.hilfw_ctl_outputs
+        self._outputs(self._state, self._out)
+
+    @classmethod
+    def from_config(cls, cfg, bench_params, trajectory=None, differentiator: str | None = None,
+                    precision: str = "double") -> "FirmwareController":
+        """Like :meth:`hil.controller.Controller.from_config` (same validation), in C."""
+        from hil.controller import Controller
+
+        return cls.from_controller(Controller.from_config(cfg, bench_params, trajectory,
+                                                          differentiator), precision)
+
+    @classmethod
+    def from_controller(cls, controller, precision: str = "double") -> "FirmwareController":
+        """The C twin of a :class:`hil.controller.Controller` (same law, gains, reference)."""
+        return cls(controller.law, controller.differentiator, controller.trajectory,
+                   controller.period, precision)
+
+    def reset(self) -> None:
+        """Restart (differentiator reset, outputs zeroed)."""
+        self.lib.hilfw_ctl_reset(self._state)
+        self._outputs(self._state, self._out)
+
+    def step(self, t: float, y_meas: float, p1_meas: float, p2_meas: float) -> float:
+        """One control period in C; returns the valve command, V. Arguments as Controller.step."""
+        u = self._step(self._state, t, y_meas, p1_meas, p2_meas)
+        self._outputs(self._state, self._out)
+        return u
+
+    def run(self, inputs):
+        """Many steps in one C call: ``inputs`` (N, 4) rows (t, y_meas, p1, p2); returns an
+        (N, 15) array with the :data:`CONTROLLER_OUTPUTS` columns after each step."""
+        import numpy as np
+
+        a, ap = _as_c(inputs)
+        if a.ndim != 2 or a.shape[1] != 4:
+            raise ValueError(f"inputs must have shape (N, 4), got {a.shape}")
+        out = np.empty((a.shape[0], len(CONTROLLER_OUTPUTS)))
+        self.lib.hilfw_ctl_run(self._state, ap, a.shape[0], out.ctypes.data_as(_c_double_p))
+        self._outputs(self._state, self._out)
+        return out
+
+    def run_cycles(self, supervisor: "FirmwareSupervisor", times, values):
+        """Full control cycles (supervisor check, control step, output guard, deadline count).
+
+        Args:
+            supervisor: the firmware supervisor (its state carries over between calls).
+            times: (N, 4) int64 rows (now_ns, cycle, encoder_rx_ns, pressure_rx_ns).
+            values: (N, 5) rows (t s, y_meas m, p1 Pa, p2 Pa, late 0/1).
+
+        Returns:
+            (N, 19) array, columns :data:`CYCLE_OUTPUTS`.
+        """
+        import numpy as np
+
+        ti, tp = _as_c(times, np.int64)
+        va, vp = _as_c(values)
+        if ti.shape != (va.shape[0], 4) or va.ndim != 2 or va.shape[1] != 5:
+            raise ValueError(f"times must be (N, 4) and values (N, 5), got {ti.shape}, {va.shape}")
+        out = np.empty((va.shape[0], len(CYCLE_OUTPUTS)))
+        self.lib.hilfw_cycle_run(self._state, supervisor._state, tp, vp, va.shape[0],
+                                 out.ctypes.data_as(_c_double_p))
+        self._outputs(self._state, self._out)
+        return out
+
+    @property
+    def fault_count(self) -> int:
+        return self.lib.hilfw_ctl_fault_count(self._state)
+
+
+def _output_property(index: int, kind=float):
+    def getter(self):
+        return kind(self._out[index])
+    getter.__doc__ = f"{CONTROLLER_OUTPUTS[index]} after the latest step"
+    return property(getter)
+
+
+for _i, _name in enumerate(CONTROLLER_OUTPUTS[:12]):
+    setattr(FirmwareController, _name, _output_property(_i, bool if _name in ("fault", "saturated")
+                                                        else float))
+del _i, _name
+
+
+class FirmwareSupervisor:
+    """The firmware's watchdog and state machine (mirror of :class:`hil.rt.states.Supervisor`).
+
+    Args:
+        config: a :class:`hil.rt.states.WatchdogConfig` (None: its defaults).
+        precision: which library (the supervisor itself computes in double either way).
+    """
+
+    def __init__(self, config=None, precision: str = "double"):
+        from hil.rt.states import WatchdogConfig
+
+        c = config or WatchdogConfig()
+        self.config = c
+        self.lib = lib = load(precision)
+        self._state = _opaque(lib.hilfw_sup_sizeof())
+        lib.hilfw_sup_init_d(self._state, _doubles([
+            c.encoder_timeout_s, c.pressure_timeout_s, c.position_min_m, c.position_max_m,
+            c.pressure_min_pa, c.pressure_max_pa, c.max_consecutive_misses,
+            1.0 if c.recovery == "auto" else 0.0, c.auto_rearm_s]))
+        self._status = (ctypes.c_int64 * 6)()
+
+    def arm(self, now_ns: int, cycle: int = 0) -> bool:
+        return self.lib.hilfw_sup_arm(self._state, now_ns, cycle)
+
+    def rearm(self, now_ns: int, cycle: int = 0) -> bool:
+        return self.lib.hilfw_sup_rearm(self._state, now_ns, cycle)
+
+    def trip(self, code: int, now_ns: int, cycle: int = 0, detail: int = 0) -> bool:
+        return self.lib.hilfw_sup_trip(self._state, int(code), now_ns, cycle, detail)
+
+    def stop(self, now_ns: int, cycle: int = 0) -> None:
+        self.lib.hilfw_sup_stop(self._state, now_ns, cycle)
+
+    def status(self) -> dict:
+        """state, fault, detail, active, consecutive_misses, n_events (ints)."""
+        self.lib.hilfw_sup_status(self._state, self._status)
+        keys = ("state", "fault", "detail", "active", "consecutive_misses", "n_events")
+        return dict(zip(keys, list(self._status)))

@@ -1,0 +1,78 @@
+/*
+ * hilfw/sil.h - the software-in-the-loop interface: what hil/firmware.py calls through ctypes.
+ *
+ * Plain doubles and arrays only, whatever the library's hilfw_real is, so one Python wrapper
+ * drives both the double and the single-precision build. Structs are opaque to the caller: it
+ * allocates hilfw_*_sizeof() bytes (8-byte aligned) and passes the pointer. Batch functions run
+ * n steps over arrays in C (one call from Python for a whole recorded run).
+ */
+#ifndef HILFW_SIL_H
+#define HILFW_SIL_H
+
+#include <string.h> /* size_t */
+#include <stdint.h>
+
+#include "hilfw/backstepping.h"
+#include "hilfw/controller.h"
+#include "hilfw/differentiators.h"
+#include "hilfw/supervisor.h"
+#include "hilfw/trajectory.h"
+
+/** "double" or "single". */
+const char *hilfw_precision(void);
+
+size_t hilfw_diff_sizeof(void);
+size_t hilfw_traj_sizeof(void);
+size_t hilfw_ctl_sizeof(void);
+size_t hilfw_sup_sizeof(void);
+
+/* Law parameters as 16 doubles, in this order (hil.backstepping.LawParams field order). */
+#define HILFW_LAW_N_PARAMS 16
+/* c1 c2 c3 u_max area mass bulk_modulus viscous supply_pressure tank_pressure v01 v02 k1 k2
+ * laminar_pressure_drop v_min */
+void hilfw_law_from_doubles(hilfw_law *law, const double p[HILFW_LAW_N_PARAMS]);
+
+/** Differentiator order, and its dynamic gains (NaN for those it does not have). */
+int hilfw_diff_get_order(const hilfw_diff *d);
+void hilfw_diff_get_dynamic_gains(const hilfw_diff *d, double out[3]);
+
+/**
+ * Step d over n samples f[0..n-1]; out[k * (order + 1) + i] = estimate i after sample k.
+ * Returns the number of samples consumed: n, or the index of the first non-finite sample.
+ */
+size_t hilfw_diff_run(hilfw_diff *d, const double *f, size_t n, double *out);
+
+/** Reference at n instants: out[k * 4 + (0..3)] = y, v, a, jerk. */
+void hilfw_traj_run(const hilfw_trajectory *tr, const double *t, size_t n, double *out);
+
+/** The law over n input rows of 9 (y v a p1 p2 y_d v_d a_d j_d): out[k] = u unsaturated. */
+void hilfw_law_run(const double p[HILFW_LAW_N_PARAMS], const double *in, size_t n, double *out);
+
+/* Controller outputs after a step, HILFW_CTL_N_OUT doubles in this order: */
+#define HILFW_CTL_N_OUT 15
+/* u u_unsat y_est v_est a_est y_ref v_ref a_ref j_ref e1 fault saturated lambda0 lambda1 lambda2 */
+bool hilfw_ctl_init_d(hilfw_controller *c, const double law[HILFW_LAW_N_PARAMS],
+                      const hilfw_diff *diff, const hilfw_trajectory *trajectory, double period);
+double hilfw_ctl_step_d(hilfw_controller *c, double t, double y_meas, double p1, double p2);
+void hilfw_ctl_outputs(const hilfw_controller *c, double out[HILFW_CTL_N_OUT]);
+uint32_t hilfw_ctl_fault_count(const hilfw_controller *c);
+
+/** n controller steps over rows of 4 (t y p1 p2): out[k * HILFW_CTL_N_OUT + i]. */
+void hilfw_ctl_run(hilfw_controller *c, const double *in, size_t n, double *out);
+
+/* Supervisor configuration as 9 doubles: encoder_timeout_s pressure_timeout_s position_min_m
+ * position_max_m pressure_min_pa pressure_max_pa max_consecutive_misses auto_recovery(0/1)
+ * auto_rearm_s */
+#define HILFW_SUP_N_CONFIG 9
+void hilfw_sup_init_d(hilfw_supervisor *s, const double cfg[HILFW_SUP_N_CONFIG]);
+/* state fault detail active consecutive_misses n_events */
+void hilfw_sup_status(const hilfw_supervisor *s, int64_t out[6]);
+
+/* Full cycles: times rows of 4 int64 (now_ns cycle encoder_rx_ns pressure_rx_ns), values rows
+ * of 5 doubles (t y p1 p2 late). out rows of HILFW_CYCLE_N_OUT doubles:
+ * u_sent state fault detail, then the HILFW_CTL_N_OUT controller outputs. */
+#define HILFW_CYCLE_N_OUT (4 + HILFW_CTL_N_OUT)
+void hilfw_cycle_run(hilfw_controller *c, hilfw_supervisor *s, const int64_t *times,
+                     const double *values, size_t n, double *out);
+
+#endif /* HILFW_SIL_H */
