@@ -1,0 +1,187 @@
+"""`hil simulate`: the closed loop in simulation (model-in-the-loop: bench model + controller, no CAN).
+
+Also the shared pieces of `hil reproduce closed-loop`: loading both configs with the CLI's
+overrides, printing the criteria, and the PNG of one run.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+from hil.errors import UserInputError
+
+CRITERIA_UNITS = {
+    "max_position_error": ("mm", 1e3), "max_true_position_error": ("mm", 1e3),
+    "max_velocity_error": ("m/s", 1.0), "max_acceleration_error": ("m/s^2", 1.0),
+    "max_velocity_estimation_error": ("m/s", 1.0),
+    "max_acceleration_estimation_error": ("m/s^2", 1.0),
+    "velocity_noise_rms": ("m/s", 1.0), "acceleration_noise_rms": ("m/s^2", 1.0),
+    "max_abs_command": ("V", 1.0),
+}
+
+
+def load_configs(bench_path, controller_path):
+    """Both configs, the controller's trajectories checked against the bench's stroke."""
+    from bench_sim.params import load_bench_params
+    from hil.controller import load_controller_config
+
+    bench = load_bench_params(bench_path)
+    cfg = load_controller_config(controller_path, half_stroke=bench.half_stroke)
+    if abs(bench.period - cfg.law.period) > 1e-12:
+        raise UserInputError(f"{cfg.source}: key 'law.period' = {cfg.law.period} s differs from "
+                             f"{bench.source}: 'integration.period' = {bench.period} s")
+    return bench, cfg
+
+
+def check_differentiator(name: str | None) -> None:
+    if name is None:
+        return
+    from hil.differentiators import available
+
+    if name not in available():
+        raise UserInputError(f"--diff {name!r}: unknown differentiator; available: "
+                             + ", ".join(available()))
+
+
+def run_with_progress(bench, cfg, scenario, diff, duration, seed, label, **overrides):
+    """run_scenario with a progress bar on stderr."""
+    from hil.simulation import run_scenario
+
+    n = int(round(duration / cfg.law.period))
+    with click.progressbar(length=n, label=label, file=click.get_text_stream("stderr")) as bar:
+        return run_scenario(bench, cfg, scenario, diff, duration, seed, progress=bar.update,
+                            **overrides)
+
+
+def plot_run(result, path: Path, title: str) -> Path:
+    """Six panels: position and reference, error, velocity and acceleration estimates against
+    the reference and the truth, valve command, chamber pressures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = result.signals
+    t = s["t"]
+    t_est = t + result.lead
+    fig, ax = plt.subplots(3, 2, figsize=(13, 10), sharex=True)
+    ax[0, 0].plot(t, s["y_ref"] * 1e3, color="black", lw=2.0, alpha=0.4, label="reference")
+    ax[0, 0].plot(t, s["y_meas"] * 1e3, lw=0.8, label="measured")
+    ax[0, 0].set_ylabel("position [mm]")
+    ax[0, 1].plot(t, (s["y_meas"] - s["y_ref"]) * 1e3, lw=0.6)
+    ax[0, 1].set_ylabel("position error [mm]")
+    ax[1, 0].plot(t, s["v"], lw=0.6, color="tab:orange", alpha=0.6, label="model truth")
+    ax[1, 0].plot(t_est, s["v_est"], lw=0.6, color="tab:blue", label="estimate")
+    ax[1, 0].plot(t, s["v_ref"], color="black", lw=1.5, alpha=0.5, label="reference")
+    ax[1, 0].set_ylabel("velocity [m/s]")
+    ax[1, 1].plot(t, s["a"], lw=0.5, color="tab:orange", alpha=0.5, label="model truth")
+    ax[1, 1].plot(t_est, s["a_est"], lw=0.5, color="tab:blue", label="estimate")
+    ax[1, 1].plot(t, s["a_ref"], color="black", lw=1.5, alpha=0.6, label="reference")
+    ax[1, 1].set_ylabel("acceleration [m/s$^2$]")
+    lim = max(1.0, 3.0 * float(abs(s["a_ref"]).max()))
+    ax[1, 1].set_ylim(-lim, lim)
+    ax[2, 0].plot(t, s["u"], lw=0.6)
+    ax[2, 0].set_ylabel("valve command [V]")
+    ax[2, 1].plot(t, s["p1_meas"] / 1e5, lw=0.6, label="p1")
+    ax[2, 1].plot(t, s["p2_meas"] / 1e5, lw=0.6, label="p2")
+    ax[2, 1].set_ylabel("pressure [bar]")
+    for a in ax.flat:
+        a.grid(True, alpha=0.3)
+    for a in (ax[0, 0], ax[1, 0], ax[1, 1], ax[2, 1]):
+        a.legend(loc="upper right", fontsize=8)
+    ax[2, 0].set_xlabel("t [s]")
+    ax[2, 1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def format_criteria(crit: dict) -> str:
+    lines = []
+    for key, (unit, scale) in CRITERIA_UNITS.items():
+        if key in crit:
+            lines.append(f"  {key:36s} {crit[key] * scale:12.5g} {unit}")
+    lines.append(f"  {'faults':36s} {crit['faults']:12d}")
+    lines.append(f"  {'end_stop_samples':36s} {crit['end_stop_samples']:12d}")
+    return "\n".join(lines)
+
+
+def _out_dir(out: str | None) -> Path:
+    path = Path(out) if out else Path("out") / "simulate"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserInputError(f"--out {path}: cannot create the folder ({exc.strerror})") from None
+    return path
+
+
+@click.command("simulate")
+@click.option("--test", "test", type=click.Choice(["1", "2", "custom"]), default=None,
+              help="paper test 1 (+-30 mm, 0.5 Hz) or 2 (+-50 mm, 1 Hz), or the config's custom "
+                   "scenario [default: the config's `scenario`]")
+@click.option("--diff", "diff", default=None, metavar="NAME",
+              help="differentiator by registry name (2od, n2od, ...) [default: the config's]")
+@click.option("--duration", type=float, default=None, help="simulated time, s [default: the "
+              "scenario's]")
+@click.option("--config", "controller_path", type=click.Path(dir_okay=False), default=None,
+              help="controller config [default: configs/controller.toml]")
+@click.option("--bench", "bench_path", type=click.Path(dir_okay=False), default=None,
+              help="bench config [default: configs/bench.toml]")
+@click.option("--seed", type=int, default=None, help="sensor noise seed [default: the bench's]")
+@click.option("--lambda-init", nargs=3, type=float, default=None,
+              help="N2OD initial dynamic gains (overrides the config)")
+@click.option("--out", default=None, help="output folder [default: out/simulate]")
+@click.option("--no-plot", is_flag=True, help="skip the PNG")
+@click.option("--json", "as_json", is_flag=True, help="print the criteria as JSON")
+def command(test, diff, duration, controller_path, bench_path, seed, lambda_init, out, no_plot,
+            as_json):
+    """Run the closed loop in simulation at 1 kHz: bench model + controller, no CAN.
+
+    The plant (bench_sim, RK4 substeps, valve command held over each 1 ms period), the sensors
+    (1 um encoder, noisy pressure transducers) and the controller (differentiator + backstepping)
+    run in one process, deterministically. Prints the paper's criteria after the start transient:
+    max position error, max velocity and acceleration errors of the estimates against the
+    reference, and the noise of the estimates. Writes run.png (position, error, estimates,
+    command, pressures), run.csv and run.npz (every signal, SI units) into --out.
+    """
+    bench, cfg = load_configs(bench_path, controller_path)
+    check_differentiator(diff)
+    scenario = None if test is None else ("custom" if test == "custom" else f"test{test}")
+    scen = cfg.scenario(scenario)
+    if duration is not None and not (math.isfinite(duration) and
+                                     scen.criteria_start < duration <= 3600.0):
+        raise UserInputError(f"--duration must be in ({scen.criteria_start}, 3600] s (after the "
+                             f"criteria window opens at {scen.criteria_start} s), got {duration}")
+    duration = scen.duration if duration is None else duration
+    name = cfg.differentiator if diff is None else diff
+    overrides = {}
+    if lambda_init is not None:
+        if name != "n2od":
+            raise UserInputError(f"--lambda-init applies to n2od only, not to {name!r}")
+        overrides["lambda_init"] = tuple(lambda_init)
+    out_dir = _out_dir(out)
+    result = run_with_progress(bench, cfg, scen.name, name, duration, seed,
+                               f"{scen.name} {name} {duration:g} s", **overrides)
+    crit = result.criteria(scen.criteria_start)
+    files = {"csv": str(result.save_csv(out_dir / "run.csv")),
+             "npz": str(result.save_npz(out_dir / "run.npz"))}
+    if not no_plot:
+        files["png"] = str(plot_run(result, out_dir / "run.png",
+                                    f"{scen.description or scen.name}: {name}"))
+    summary = {"scenario": scen.name, "differentiator": result.info["differentiator"],
+               "duration": duration, "criteria": crit, "files": files,
+               "substeps": result.info["substeps"],
+               "pressure_clamps": result.info["pressure_clamps"]}
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    click.echo(f"{scen.name} ({scen.description}), {name}, {duration:g} s simulated; "
+               f"criteria from t = {scen.criteria_start:g} s:")
+    click.echo(format_criteria(crit))
+    for kind, path in files.items():
+        click.echo(f"  wrote {path}")
