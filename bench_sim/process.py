@@ -12,7 +12,9 @@ Every period (1 ms by default) the bench node
    and pressure frames (and the accelerometer frame when enabled);
 4. records the true state in a memory-mapped ``bench.npy`` (see :data:`BENCH_RECORD`);
 5. integrates the plant (``bench_sim.model.Plant``) over the next period with the command held
-   (zero-order hold): the command read at tick k acts on [t_k, t_k+1].
+   (zero-order hold). In lockstep the command of step k acts on [t_k, t_k+1]; in realtime the
+   bench listens for commands during the period and applies each from its arrival time
+   (:meth:`BenchNode._integrate_period`).
 
 Heartbeats every 100 ms and on every change of state or flags. In realtime the loop runs on its own
 :class:`hil.rt.clocks.RealtimeClock`, free-running like an encoder; ticks lost to an overrun are
@@ -87,6 +89,7 @@ class BenchOptions:
         lockstep_timeout_s: in lockstep, how long to wait (wall time) for a command before
             advancing anyway (counted as a stall).
         lockstep_start_timeout_s: in lockstep, how long to wait for the controller's heartbeat.
+        listen_guard_s: realtime: stop listening for commands this long before the next tick.
         record_path: where to write ``bench.npy``; None = no record.
         summary_path: where to write the JSON summary at the end; None = none.
         capacity: record slots (default: duration / period + 10 s worth, or 10 minutes).
@@ -97,6 +100,7 @@ class BenchOptions:
     duration_s: float | None = None
     lockstep_timeout_s: float = 2.0
     lockstep_start_timeout_s: float = 30.0
+    listen_guard_s: float = 0.2e-3
     record_path: Path | None = None
     summary_path: Path | None = None
     capacity: int | None = None
@@ -182,6 +186,8 @@ class BenchNode:
                      "BenchHeartbeat": 0, "BenchEmergency": 0}
         self.records: MappedRecords | None = None
         self.error: str | None = None
+        self.u_applied = 0.0
+        self._listen_guard_ns = int(self.options.listen_guard_s * 1e9)
 
     # -- receiving ----------------------------------------------------------------------------
     def _receive(self, msg: can.Message) -> bool:
@@ -310,6 +316,46 @@ class BenchNode:
             if arb == prs_id:
                 markers += 1
         return markers
+
+    def _integrate_period(self, u: float) -> None:
+        """Realtime: advance the plant to the next tick, applying commands as they arrive.
+
+        The bench listens (``bus.recv`` with a timeout, no busy wait) until ``listen_guard_s``
+        before the next tick. A valid command that arrives at tau splits the period: the old
+        command acts on [t_k, tau], the new one from tau on, as a servovalve applies a command
+        when it receives it. Without this the command would wait for the next tick and the
+        loop would carry a whole extra period of delay (which destabilises the c = 400 law).
+        """
+        clock = self.clock
+        plant = self.plant
+        period_ns = clock.period_ns
+        start = clock.planned_ns
+        end = start + period_ns
+        deadline = end - self._listen_guard_ns
+        done = start
+        recv = self.bus.recv
+        monotonic_ns = time.monotonic_ns
+        guard = self.command_guard
+        while True:
+            remaining = deadline - monotonic_ns()
+            if remaining <= 0:
+                break
+            msg = recv(remaining * 1e-9)
+            if msg is None:
+                break
+            before = guard.accepted
+            self._receive(msg)
+            if guard.accepted != before:
+                arrival = monotonic_ns()
+                if arrival > end:
+                    arrival = end
+                if arrival > done:
+                    plant.step(u, (arrival - done) * 1e-9)
+                    done = arrival
+                u = self._valve_voltage()
+        if end > done:
+            plant.step(u, (end - done) * 1e-9)
+        self.u_applied = u
 
     def _heartbeat(self, flags: int, force: bool = False) -> None:
         key = (self.state, self.fault_code, flags)
@@ -456,7 +502,10 @@ class BenchNode:
                     rec["valid"][i] = 1
                 # Advance the physics over [t_k, t_k+1] with u held.
                 plant.external_force = load
-                plant.step(u)
+                if lockstep:
+                    plant.step(u)
+                else:
+                    self._integrate_period(u)
                 self.step = k + 1
                 if not lockstep:
                     clock.wait()

@@ -51,6 +51,7 @@ CONTROL_RECORD = np.dtype([
     ("cycle", "<i8"),
     ("t", "<f8"),              # clock time of the cycle, s since start
     ("t_ref", "<f8"),          # trajectory time, s (NaN when not RUN)
+    ("wall_ns", "<i8"),        # time.monotonic_ns() at the cycle's start (to match bench steps)
     ("y_meas", "<f8"), ("p1", "<f8"), ("p2", "<f8"),      # m, Pa, Pa
     ("y_est", "<f8"), ("v_est", "<f8"), ("a_est", "<f8"),  # m, m/s, m/s^2
     ("y_ref", "<f8"), ("v_ref", "<f8"), ("a_ref", "<f8"),  # m, m/s, m/s^2
@@ -352,7 +353,8 @@ class ControlNode:
             if msg is None:
                 continue
             self._handle(msg, time.monotonic_ns())
-            if self._enc_new:
+            # Only a frame that just arrived gives the phase (older ones were queued).
+            if self._enc_new and time.time() - msg.timestamp < 0.2e-3:
                 time.sleep(self.options.phase_s)
                 return
 
@@ -505,6 +507,7 @@ class ControlNode:
                 rec["cycle"][i] = cycle
                 rec["t"][i] = (wake - t0) * 1e-9
                 rec["t_ref"][i] = t_ref
+                rec["wall_ns"][i] = monotonic_ns() if lockstep else wake
                 rec["y_meas"][i] = y
                 rec["p1"][i] = p1
                 rec["p2"][i] = p2

@@ -1,0 +1,87 @@
+"""`hil bench`: the bench simulator as its own process on a CAN bus."""
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import click
+
+
+@click.command("bench")
+@click.option("--interface", "-i", default=None, help="python-can interface (default: socketcan, "
+              "or python-can's configuration: ~/.canrc, CAN_INTERFACE).")
+@click.option("--channel", "-c", default=None, help="python-can channel (default: vcan0).")
+@click.option("--clock", type=click.Choice(["realtime", "lockstep"]), default="realtime",
+              show_default=True, help="realtime: free-running 1 ms; lockstep: one period per "
+              "valve command (see docs/hil.md).")
+@click.option("--duration", type=float, default=None, help="Stop after this bench time [s] "
+              "(default: until SIGINT/SIGTERM).")
+@click.option("--scenario", multiple=True, help="Fault scenario file or name in "
+              "configs/scenarios/ (repeatable: they compose).")
+@click.option("--fault", multiple=True, help='One fault, e.g. "drop,frame=EncoderPosition,'
+              'start_s=1,duration_s=0.02" (repeatable; keys of bench_sim/faults.py).')
+@click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Bench parameters (default configs/bench.toml).")
+@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="HIL settings (default configs/run.toml).")
+@click.option("--valve-timeout", type=float, default=None,
+              help="Valve-command watchdog [s] (default from run.toml: 0.005).")
+@click.option("--record", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the true state of every step here (.npy).")
+@click.option("--summary", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the bench's summary here (.json) at the end.")
+@click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO, locked memory, frozen GC.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def command(interface, channel, clock, duration, scenario, fault, bench_config, run_config,
+            valve_timeout, record, summary, rt, as_json):
+    """Run the simulated bench (cylinder, servovalve, sensors) on a CAN bus.
+
+    Every period it sends EncoderPosition and ChamberPressures frames, applies the newest valid
+    ValveCommand (zero-order hold) and centres the spool when no valid command came for the
+    valve timeout (heartbeat Flags bit 0). Faults (drop, delay, duplicate, corrupt frames;
+    frozen encoder; sensor noise; load step) come from --scenario files and --fault flags.
+    Stops cleanly on SIGINT/SIGTERM.
+    """
+    from bench_sim.faults import Scenario, load_scenario, parse_fault_flag
+    from bench_sim.params import load_bench_params
+    from bench_sim.process import BenchNode, BenchOptions, install_stop_handlers
+    from hil import buses
+    from hil.frames import load_codecs
+    from hil.launcher import load_run_settings
+    from hil.rt.clocks import make_clock
+    from hil.rt.sched import apply_realtime
+
+    settings = load_run_settings(run_config)
+    params = load_bench_params(bench_config)
+    scen = Scenario()
+    for s in scenario:
+        scen = scen + load_scenario(s)
+    scen = scen + Scenario(tuple(parse_fault_flag(f, i) for i, f in enumerate(fault, 1)))
+    codecs = load_codecs()
+    plan = buses.select_bus(interface, channel, fallback=False)
+    if plan.single_process:
+        raise click.UsageError("the virtual bus connects one process only: use `hil run`, "
+                               "which runs both nodes in one process on it")
+    bus = buses.open_bus(plan, receive_buffer_bytes=1 << 20)
+    granted = apply_realtime() if rt else None
+    opts = BenchOptions(valve_timeout_s=valve_timeout or settings["bench"]["valve_timeout_s"],
+                        heartbeat_period_s=settings["bench"]["heartbeat_period_s"],
+                        duration_s=duration, record_path=record, summary_path=summary)
+    clk = make_clock(clock, params.period, **({"spin_s": 0.0} if clock == "realtime" else {}))
+    node = BenchNode(bus, codecs, params, clk, scen, opts)
+    install_stop_handlers(node.stop_event)
+    try:
+        result = node.run()
+    finally:
+        bus.shutdown()
+    result["realtime_granted"] = granted
+    if as_json:
+        click.echo(json.dumps(result, indent=2, default=str))
+    else:
+        click.echo(f"bench: {result['steps']} steps ({result['bench_time_s']:.3f} s), "
+                   f"commands {result['valve_command_frames']['accepted']} accepted, "
+                   f"{sum(v for k, v in result['valve_command_frames'].items() if k not in ('accepted', 'lost', 'skips', 'resyncs'))} rejected, "
+                   f"{len(result['watchdog_events'])} watchdog events")
+    if result.get("error"):
+        raise click.ClickException(result["error"])

@@ -1,0 +1,103 @@
+"""`hil control`: the 1 ms controller as its own process, against the simulator or a real bench."""
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+
+import click
+
+
+@click.command("control")
+@click.option("--interface", "-i", default=None, help="python-can interface (pcan, kvaser, "
+              "slcan, gs_usb, socketcan, ...; default: socketcan or python-can's configuration).")
+@click.option("--channel", "-c", default=None, help="python-can channel (default: vcan0).")
+@click.option("--bitrate", type=int, default=None, help="Bit rate for physical interfaces [bit/s].")
+@click.option("--clock", type=click.Choice(["realtime", "lockstep"]), default="realtime",
+              show_default=True, help="realtime: absolute 1 ms deadlines; lockstep: paced by "
+              "the bench's frames (simulator only).")
+@click.option("--test", default=None, help="Scenario of controller.toml: 1, 2 or a name.")
+@click.option("--diff", default=None, help="Differentiator (default from controller.toml: n2od).")
+@click.option("--duration", type=float, default=None, help="Run this long once armed [s].")
+@click.option("--arm", is_flag=True, help="Arm on a physical interface (needed there: it starts "
+              "disarmed at 0 V otherwise). Simulator buses arm by themselves.")
+@click.option("--firmware", is_flag=True, help="Use the C firmware's control step (hil.firmware).")
+@click.option("--recovery", type=click.Choice(["latched", "auto"]), default=None,
+              help="How FAULT is left (default from run.toml [watchdog]).")
+@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="Nominal model of the law (default configs/bench.toml).")
+@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--jitter", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Per-cycle timing log (.npy).")
+@click.option("--signals", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Per-cycle signal log (.npy).")
+@click.option("--summary", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the summary here (.json).")
+@click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO 80, locked memory, frozen GC; "
+              "reports what was granted.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmware, recovery,
+            controller_config, bench_config, run_config, jitter, signals, summary, rt, as_json):
+    """Run the controller: N2OD differentiator + backstepping at 1 kHz over CAN.
+
+    It reads EncoderPosition/ChamberPressures (E2E-checked: corrupted, repeated, stale, wrong
+    length or unknown frames are counted and ignored), sends ValveCommand every period and a
+    heartbeat every 100 ms. States INIT -> RUN -> FAULT -> STOPPED: in every state but RUN the
+    command is 0 V. On a physical interface it starts disarmed and needs --arm; then it checks
+    the first frames, ramps in and honours the soft stroke limits. SIGINT/SIGTERM stop it
+    cleanly: the last command sent is 0 V and the logs are complete.
+    """
+    from hil import buses
+    from hil.frames import load_codecs
+    from hil.launcher import build_controller, control_node_from_settings, load_run_settings
+    from hil.rt.sched import apply_realtime
+
+    settings = load_run_settings(run_config)
+    controller, scenario, params = build_controller(test, diff, controller_config, None,
+                                                    firmware)
+    extra = {"bitrate": bitrate} if bitrate else {}
+    plan = buses.select_bus(interface, channel, fallback=False, **extra)
+    if plan.single_process:
+        raise click.UsageError("the virtual bus connects one process only: use `hil run`")
+    physical = plan.physical
+    if physical and clock == "lockstep":
+        raise click.UsageError("--clock lockstep needs the simulator (a real bench has no "
+                               "lockstep); use realtime on a physical interface")
+    if physical and not arm:
+        click.echo("physical interface: starting DISARMED (0 V, heartbeat sent); pass --arm "
+                   "to arm after the plausibility checks", err=True)
+    bus = buses.open_bus(plan, receive_buffer_bytes=1 << 20)
+    granted = apply_realtime() if rt else None
+    node = control_node_from_settings(
+        bus, codecs := load_codecs(), controller, settings, clock, params.period,
+        duration if duration is not None else scenario.duration, jitter, signals, summary,
+        recovery or (settings["watchdog"]["recovery"] if physical
+                     else settings["run"]["simulator_recovery"]),
+        physical=physical, arm=(arm or not physical), firmware=firmware)
+    if physical and not arm:
+        node.options.arm_timeout_s = None
+
+    def stop(signum, frame):
+        node.stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        result = node.run()
+    finally:
+        bus.shutdown()
+    result["realtime_granted"] = granted
+    if as_json:
+        click.echo(json.dumps(result, indent=2, default=str))
+    else:
+        t = result["timing"] or {}
+        wl = t.get("wake_latency_us", {})
+        click.echo(f"controller: {result['cycles']} cycles, final state {result['state']}, "
+                   f"last command {result['last_command_v']:.3f} V; wake latency p99 "
+                   f"{wl.get('p99', float('nan')):.1f} us; rejects {result['rejects_by_reason']}")
+        if granted:
+            click.echo("realtime: " + ", ".join(f"{k}={'yes' if v['granted'] else 'no'} "
+                                                 f"({v['detail']})" for k, v in granted.items()))
+    if result.get("error"):
+        raise click.ClickException(result["error"])

@@ -1,0 +1,114 @@
+"""`hil run`: bench + controller on one CAN bus, a real-time run, and its summary."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+
+def _fmt(value, scale=1.0, digits=3):
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value * scale:.{digits}f}"
+
+
+@click.command("run")
+@click.option("--test", type=str, default=None, help="Scenario: 1 (+-30 mm, 0.5 Hz), 2 (+-50 mm, "
+              "1 Hz) or a [scenarios.*] name of controller.toml (default: its choice).")
+@click.option("--diff", default=None, help="Differentiator: n2od (default), 2od, st, n1od, ...")
+@click.option("--duration", type=float, default=None, help="Run time once armed [s] "
+              "(default: the scenario's).")
+@click.option("--interface", "-i", default=None, help="python-can interface (default: socketcan "
+              "vcan0; falls back to udp_multicast in a private network namespace, then virtual).")
+@click.option("--channel", "-c", default=None, help="python-can channel.")
+@click.option("--clock", type=click.Choice(["realtime", "lockstep"]), default="realtime",
+              show_default=True, help="lockstep: deterministic, faster than real time.")
+@click.option("--scenario", multiple=True, help="Fault scenario for the bench (repeatable).")
+@click.option("--fault", multiple=True, help="One fault for the bench (repeatable), e.g. "
+              '"drop,frame=EncoderPosition,start_s=2,duration_s=0.01".')
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Run folder (default runs/<timestamp>/).")
+@click.option("--log-format", type=click.Choice(["log", "asc", "blf"]), default="log",
+              show_default=True, help="Frame log format (python-can's writers; log = candump).")
+@click.option("--csv", is_flag=True, help="Also write the jitter log as CSV.")
+@click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO, locked memory, frozen GC.")
+@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def command(test, diff, duration, interface, channel, clock, scenario, fault, out, log_format,
+            csv, rt, run_config, controller_config, bench_config, as_json):
+    """Run the bench simulator and the 1 ms controller as two processes on a CAN bus.
+
+    Starts both, waits for both heartbeats, runs the test trajectory, stops both cleanly and
+    prints the tracking errors, the estimation errors, the loop's timing (with cyclictest as the
+    machine's baseline when installed), watchdog events and the paths of the logs and plots.
+    Every run writes a folder with the frame log (candump .log), the jitter log, the signals, a
+    PNG summary and the configs used.
+    """
+    from hil import buses
+    from hil.launcher import run_hil
+
+    plan = buses.select_bus(interface, channel)
+    if plan.needs_netns:
+        click.echo(plan.message, err=True)
+        buses.reexec_in_netns()  # never returns
+    result = run_hil(test=test, diff=diff, duration=duration, interface=interface,
+                     channel=channel, clock=clock, scenarios=scenario, faults=fault, out_dir=out,
+                     log_format=log_format, csv=csv, rt=rt, run_config=run_config,
+                     controller_config=controller_config, bench_config=bench_config, plan=plan,
+                     echo=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
+    s = result.summary
+    if as_json:
+        click.echo(json.dumps(s, indent=2, default=str))
+        return
+    e = s.get("errors", {})
+    c = s.get("control", {})
+    b = s.get("bench", {})
+    t = c.get("timing") or {}
+    click.echo("")
+    click.echo(f"== run {result.run_dir}")
+    click.echo(f"tracking (RUN, t >= {e.get('criteria_start_s', 'n/a')} s, {e.get('cycles_used', 0)}"
+               f" cycles): max |e| {_fmt(e.get('max_position_error_m'), 1e3)} mm measured, "
+               f"{_fmt(e.get('max_true_position_error_m'), 1e3)} mm true; RMS "
+               f"{_fmt(e.get('rms_position_error_m'), 1e3)} mm")
+    click.echo(f"estimation vs bench truth: max |v err| "
+               f"{_fmt(e.get('max_velocity_estimation_error_m_s'), 1, 4)} m/s, max |a err| "
+               f"{_fmt(e.get('max_acceleration_estimation_error_m_s2'), 1, 3)} m/s^2")
+    if t:
+        for key, label in (("wake_latency_us", "wake latency"), ("period_us", "period"),
+                           ("compute_us", "compute"), ("sample_age_us", "sample age")):
+            p = t[key]
+            click.echo(f"{label:>13} [us]: p50 {_fmt(p['p50'], 1, 1)}  p99 {_fmt(p['p99'], 1, 1)}"
+                       f"  p99.9 {_fmt(p['p99.9'], 1, 1)}  max {_fmt(p['max'], 1, 1)}")
+        click.echo(f"deadline misses {t['deadline_misses']}, skipped ticks {t['skipped_ticks']}"
+                   f" of {t['cycles']} cycles ({t['clock']})")
+    base = s.get("baseline")
+    if base and "max_us" in base:
+        click.echo(f"machine baseline ({base['tool']}, same time): min {base['min_us']} us, "
+                   f"avg {base['avg_us']} us, max {base['max_us']} us")
+    else:
+        click.echo("machine baseline: cyclictest not installed (apt-get install rt-tests)"
+                   if s["run"]["clock"] == "realtime" else "machine baseline: n/a (lockstep)")
+    rej = {k: v for k, v in (c.get("rejects_by_reason") or {}).items() if v}
+    click.echo(f"controller frames rejected: {rej or 'none'}; bench valve-command rejects: "
+               f"{ {k: v for k, v in (b.get('valve_command_frames') or {}).items() if v and k != 'accepted'} or 'none'}")
+    events = (c.get("supervisor") or {}).get("events", [])
+    click.echo(f"controller state events ({len(events)}):")
+    for ev in events[:12]:
+        click.echo(f"  t={ev['time_s']:.3f} s cycle {ev['cycle']}: {ev['from']} -> {ev['to']}"
+                   f" {ev['fault'] if ev['fault'] != 'NONE' else ''} ({ev['reason']})")
+    if len(events) > 12:
+        click.echo(f"  ... {len(events) - 12} more in control.json")
+    wev = [w for w in b.get("watchdog_events", []) if "no valid" in (w.get("reason") or "")]
+    click.echo(f"bench valve watchdog timeouts: {len(wev)}"
+               + (f" (first at t={wev[0]['t']:.3f} s)" if wev else ""))
+    click.echo(f"last command sent: {_fmt(c.get('last_command_v'), 1, 3)} V, Enable "
+               f"{c.get('last_enable')}")
+    for k, v in s.get("files", {}).items():
+        click.echo(f"{k:>12}: {v}")
+    for node in ("control", "bench"):
+        if s.get(node, {}).get("error"):
+            click.echo(f"{node} error: {s[node]['error']}")
