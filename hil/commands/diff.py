@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 from pathlib import Path
 
 import click
@@ -92,8 +93,8 @@ def sampling_period(path: Path, times: np.ndarray, lines: list[int], max_jitter:
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise UserInputError(f"{path}:{lines[k]}: time {times[k]!r} does not increase (previous "
-                             f"{times[k - 1]!r})")
+        raise UserInputError(f"{path}:{lines[k]}: time {float(times[k])!r} does not increase "
+                             f"(previous {float(times[k - 1])!r})")
     dt = float(np.median(steps))
     off = np.flatnonzero(np.abs(steps - dt) > max_jitter * dt)
     if off.size:
@@ -165,7 +166,7 @@ def command(input_csv: Path, algo: str, column: str, dt: float | None, time_colu
         sampling_period(input_csv, times, lines, max_jitter)
     diff = make(algo, dt, **gains)
     with click.progressbar(length=signal.size, label=f"{algo} over {signal.size} samples",
-                           file=click.get_text_stream("stderr")) as bar:
+                           file=sys.stderr) as bar:
         est = differentiate(diff, signal, progress=bar.update)
     t = times if times is not None else np.arange(signal.size) * dt
     names = ["t", "t_estimate", column] + [f"{column}_d{i}" for i in range(est.shape[1])]

@@ -18,7 +18,7 @@ from hil.errors import UserInputError
 
 
 def _bar(length: int, label: str):
-    return click.progressbar(length=length, label=label, file=click.get_text_stream("stderr"))
+    return click.progressbar(length=length, label=label, file=sys.stderr)
 
 
 def _out_dir(out: str | None, name: str) -> Path:

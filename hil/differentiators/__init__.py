@@ -244,7 +244,7 @@ def differentiate(name_or_differentiator: str | Differentiator, signal: Sequence
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
         raise NonFiniteSampleError(
-            f"signal sample {int(bad[0])} is {values[bad[0]]!r}: every sample must be finite "
+            f"signal sample {int(bad[0])} is {float(values[bad[0]])!r}: every sample must be finite "
             f"({bad.size} non-finite sample(s))")
     step = diff.step
     samples = values.tolist()
