@@ -60,3 +60,35 @@ def test_signals_are_consistent_and_saved(tmp_path):
     table = np.loadtxt(csv, delimiter=",", skiprows=1)
     assert table.shape == (n, len(SIGNALS))
     assert np.allclose(table[:, SIGNALS.index("p1")], s["p1"], rtol=1e-8)
+
+
+def test_simulate_cli_json_and_files(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    import cli
+
+    out = tmp_path / "sim"
+    result = CliRunner().invoke(cli.cli, ["simulate", "--test", "1", "--diff", "2od",
+                                          "--duration", "1.5", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output[result.output.index("{"):])
+    assert summary["scenario"] == "test1"
+    assert 0.0 < summary["criteria"]["max_position_error"] < 0.25e-3
+    assert (out / "run.csv").exists() and (out / "run.npz").exists() and (out / "run.png").exists()
+
+
+def test_simulate_cli_bad_input_exits_2_naming_the_problem(tmp_path):
+    from click.testing import CliRunner
+
+    import cli
+
+    runner = CliRunner()
+    result = runner.invoke(cli.cli, ["simulate", "--diff", "nope", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "--diff" in result.output
+    bad = tmp_path / "bench.toml"
+    from bench_sim.params import DEFAULT_PATH
+    bad.write_text(DEFAULT_PATH.read_text().replace("moving_mass = 5.9", "moving_mass = -1.0"))
+    result = runner.invoke(cli.cli, ["simulate", "--bench", str(bad), "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "cylinder.moving_mass" in result.output

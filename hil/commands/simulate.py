@@ -6,6 +6,7 @@ overrides, printing the criteria, and the PNG of one run.
 from __future__ import annotations
 
 import json
+import sys
 import math
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def run_with_progress(bench, cfg, scenario, diff, duration, seed, label, **overr
     from hil.simulation import run_scenario
 
     n = int(round(duration / cfg.law.period))
-    with click.progressbar(length=n, label=label, file=click.get_text_stream("stderr")) as bar:
+    with click.progressbar(length=n, label=label, file=sys.stderr) as bar:
         return run_scenario(bench, cfg, scenario, diff, duration, seed, progress=bar.update,
                             **overrides)
 
