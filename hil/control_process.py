@@ -199,6 +199,7 @@ class ControlNode:
         self.commands_sent = 0
         self.last_command = (0.0, 0)
         self.arm_ns = -1
+        self.first_arm_ns = -1
         self.arm_notes: list[dict] = []
         self.trajectory = getattr(controller, "trajectory", None)
         self.error: str | None = None
@@ -337,6 +338,8 @@ class ControlNode:
             else:
                 ctrl.trajectory = traj
         self.arm_ns = now_ns
+        if self.first_arm_ns < 0:
+            self.first_arm_ns = now_ns
         self.arm_notes.append({"t": now_ns * 1e-9, "note": reason})
 
     def _phase_lock(self) -> None:
@@ -524,8 +527,8 @@ class ControlNode:
                 rec["valid"][i] = 1
             cycle += 1
             self.cycles = cycle
-            if duration_ns is not None and self.arm_ns >= 0 and \
-                    wake - self.arm_ns >= duration_ns - period_ns // 2:
+            if duration_ns is not None and self.first_arm_ns >= 0 and \
+                    wake - self.first_arm_ns >= duration_ns - period_ns // 2:
                 break
 
     def _finish(self) -> None:
