@@ -329,3 +329,19 @@ def test_dispatcher_routes_counts_unknown_ids_and_error_frames():
     assert CODECS.chamber_pressures.unpack(p_guard.data)[:2] == (2e6, 3e6)
     with pytest.raises(ValueError, match="two guards"):
         Dispatcher([FrameGuard(ENC), FrameGuard(ENC)])
+
+
+def test_guard_crc_agrees_with_e2e_on_random_frames():
+    """The guard's two-bytes-at-a-time CRC equals hil.e2e.frame_crc (all 256 CRC values)."""
+    import random
+    rng = random.Random(1)
+    guard = FrameGuard(ENC, check_sequence=False)
+    for _ in range(3000):
+        data = bytearray(rng.randbytes(8))
+        good = data[7] == e2e.frame_crc(ENC.frame_id, data)
+        code = guard.check(can.Message(arbitration_id=ENC.frame_id, data=data,
+                                       is_extended_id=False))
+        assert (code == ACCEPTED) == good
+        e2e.seal(ENC.frame_id, data, data[6])
+        assert guard.check(can.Message(arbitration_id=ENC.frame_id, data=data,
+                                       is_extended_id=False)) == ACCEPTED
