@@ -25,10 +25,6 @@ from bench_sim.params import BenchParams
 __all__ = ["Encoder", "PressureSensor", "Accelerometer", "BenchSensors", "sensors_from_params"]
 
 
-def _quantise(value: float, resolution: float) -> float:
-    return round(value / resolution) * resolution
-
-
 class Encoder:
     """Linear position encoder.
 

@@ -26,9 +26,8 @@ lets the caller (the watchdog) decide what to do with the flag.
 """
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
 
