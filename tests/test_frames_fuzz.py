@@ -67,3 +67,39 @@ def test_dispatcher_never_raises_and_counts_every_frame(frames):
     total_accepted = sum(g.accepted for g in guards)
     assert total_accepted == accepted
     assert total_accepted + disp.rejected == len(frames)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(history=st.lists(st.integers(0, 255), max_size=40), start=st.integers(0, 255),
+       max_delta=st.integers(1, 30), resync_after=st.integers(1, 5))
+def test_guard_sequence_invariants_and_liveness(history, start, max_delta, resync_after):
+    """Any counter history: each frame counted once; accepted steps are in the window or a
+    resync; lost frames add up; and an in-sequence stream always gets through."""
+    enc = CODECS.encoder_position
+    guard = FrameGuard(enc, max_delta=max_delta, resync_after=resync_after)
+
+    def send(counter):
+        data = enc.pack(0.0, 1, counter)
+        return guard.check(can.Message(arbitration_id=enc.frame_id, data=data,
+                                       is_extended_id=False))
+
+    accepted = []
+    expected_lost = 0
+    resyncs = 0
+    for counter in history:
+        before = guard.resyncs
+        if send(counter) == 0:
+            if accepted and guard.resyncs == before:
+                delta = (counter - accepted[-1]) % 256
+                assert 1 <= delta <= max_delta
+                expected_lost += delta - 1
+            resyncs += guard.resyncs - before
+            accepted.append(counter)
+    counts = guard.counts()
+    assert sum(counts[r] for r in ("accepted", "repeated", "stale")) == len(history)
+    assert counts["accepted"] == len(accepted) and counts["resyncs"] == resyncs
+    assert counts["lost"] == expected_lost
+    # Liveness: an in-sequence run is accepted after at most resync_after + 1 frames (the +1:
+    # the run may pass through the last accepted counter once, which is a repeat).
+    codes = [send((start + i) % 256) for i in range(resync_after + 1)]
+    assert codes[-1] == 0
