@@ -57,9 +57,10 @@ def _thin(n: int, limit: int = 20000) -> slice:
     return slice(None, None, max(1, n // limit))
 
 
-def _plot_estimates(path: Path, title: str, series: dict, labels: list[str],
+def _plot_estimates(path: Path, title: str, series: dict, labels: list[str], transient: float,
                     derivative_names=("f'", "f''")) -> None:
-    """Two columns (1st and 2nd derivative): estimates over the truth, then |error| (log)."""
+    """Two columns (1st and 2nd derivative): estimates over the truth, then |error| (log); the
+    excluded start-up transient is shaded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,6 +79,8 @@ def _plot_estimates(path: Path, title: str, series: dict, labels: list[str],
                 truth_drawn = True
             ax_est.plot(t, est, lw=0.8, label=label)
             ax_err.semilogy(t, abs(est - truth) + 1e-12, lw=0.6, label=label)
+        for ax in (ax_est, ax_err):
+            ax.axvspan(0.0, transient, color="grey", alpha=0.12, lw=0)
         ax_est.set_ylabel(f"{derivative_names[col]} estimate")
         ax_err.set_ylabel(f"|{derivative_names[col]} error|")
         ax_err.set_xlabel("t (s)")
@@ -127,7 +130,7 @@ def table1_command(dt: float, duration: float, transient: float, out: str | None
     json_path = _write(folder, "table1", result)
     png = folder / "table1.png"
     _plot_estimates(png, f"Table I: h(t) = cos(0.6 pi t), dt = {dt:g} s",
-                    result["series"], ["ST", "N1OD", "2OD", "N2OD", "ST implicit"])
+                    result["series"], ["ST", "N1OD", "2OD", "N2OD", "ST implicit"], transient)
     if as_json:
         click.echo(json.dumps(_strip_series(result), indent=2))
         return
@@ -170,13 +173,13 @@ def noise_command(dt: float, duration: float, transient: float, std: float, seed
     if not (math.isfinite(std) and std >= 0):
         raise UserInputError(f"--std must be >= 0, got {std}")
     folder = _out_dir(out, "noise")
-    with _bar(5, "noise") as bar:
+    with _bar(6, "noise") as bar:
         result = paper.noise(dt=dt, duration=duration, transient=transient, std=std, seed=seed,
                              keep_series=True, progress=bar.update)
     json_path = _write(folder, "noise", result)
     png = folder / "noise.png"
     _plot_estimates(png, f"Section IV-B: h(t) + N(0, {std:g}^2), dt = {dt:g} s",
-                    result["series"], ["2OD", "2OD rate output", "N2OD"])
+                    result["series"], ["2OD rate output", "N2OD", "2OD"], transient)
     if as_json:
         click.echo(json.dumps(_strip_series(result), indent=2))
         return
@@ -186,8 +189,11 @@ def noise_command(dt: float, duration: float, transient: float, std: float, seed
     names = ("std(h' noise)", "std(h'' noise)", "max|h' err|", "max|h'' err|")
     click.echo(f"{'':18}{names[0]:>16}{names[1]:>16}{names[2]:>14}{names[3]:>14}  gains")
     for label, row in result["rows"].items():
-        gains = {k: v for k, v in row["settings"].items()
-                 if k in ("lambdas", "k0", "k1", "output")} or row["settings"]["first"]
+        shown = ("lambdas", "k0", "k1", "output")
+        settings = row["settings"].get("first", row["settings"])
+        gains = {k: v for k, v in settings.items() if k in shown}
+        if "first" in row["settings"]:
+            gains["cascade"] = "same gains twice"
         click.echo(f"{label:18}{row['noise_std1']:16.3g}{row['noise_std2']:16.3g}"
                    f"{row['e_max1']:14.3g}{row['e_max2']:14.3g}  {gains}")
     for label, r in result["ratio_2od_over_n2od"].items():

@@ -139,7 +139,8 @@ def noise(dt: float = 1e-4, duration: float = 15.0, transient: float = 5.0, std:
     on the noise-free signal; its standard deviation (after the transient) is the noise
     amplification reported, in the unit of that derivative. Gains are the paper's: ST (10, 8),
     N1OD K0 = 8 (cascades use the same gains twice), 2OD (8, 7, 3), N2OD K0 = 7, K1 = 4.
-    2OD is reported with both outputs (states z_i, and rates v_i as the paper's "z_i = v_{i-1}").
+    2OD and N2OD are reported with both outputs (states z_i, and rates v_i as the paper's
+    "z_i = v_{i-1}"); the ratios compare N2OD's default (rate) output with both 2OD outputs.
 
     Args:
         dt: sampling period (s).
@@ -160,6 +161,7 @@ def noise(dt: float = 1e-4, duration: float = 15.0, transient: float = 5.0, std:
         ("2OD", "2od", {"lambdas": (8.0, 7.0, 3.0)}),
         ("2OD rate output", "2od", {"lambdas": (8.0, 7.0, 3.0), "output": "rate"}),
         ("N2OD", "n2od", {"k0": 7.0, "k1": 4.0}),
+        ("N2OD state output", "n2od", {"k0": 7.0, "k1": 4.0, "output": "state"}),
     ]
     rows, series = {}, {}
     m = t >= transient
