@@ -249,7 +249,8 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
     Returns:
         dict with ``mean`` (whole log), ``peak`` (largest load in any window of ``window`` s,
         found over windows starting at each frame), ``peak_time`` (s, start of that window) and
-        ``bins``: (start times, loads) of consecutive fixed windows, for plots and percentiles.
+        ``bins``: (start times, loads) of consecutive whole windows from the first frame (a
+        partial last window is left out), for plots and percentiles.
         Loads are fractions of the bus capacity (1.0 = 100 %).
     """
     n = len(timestamps)
@@ -266,9 +267,9 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
     best = int(np.argmax(in_window))
     peak = float(in_window[best]) / bitrate / window
     t0 = float(timestamps[0])
-    nbins = max(1, int(np.floor(duration / window)) + 1)
-    which = np.minimum(((timestamps - t0) / window).astype(np.int64), nbins - 1)
-    per_bin = np.bincount(which, weights=bits, minlength=nbins)
+    nbins = max(1, int(np.floor(duration / window)))  # whole windows only: no partial last bin
+    which = ((timestamps - t0) / window).astype(np.int64)
+    per_bin = np.bincount(which, weights=bits, minlength=nbins)[:nbins]
     starts = t0 + window * np.arange(nbins)
     return {"mean": mean, "peak": peak, "peak_time": float(timestamps[best]),
             "bins": (starts, per_bin / bitrate / window)}

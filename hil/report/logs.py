@@ -188,10 +188,11 @@ def read_log_python_can(path: str | Path, progress: Callable[[str], None] | None
         _read_bytes(path)  # raises the UserInputError that says why
     try:
         reader = can.LogReader(str(path))
-    except ValueError as exc:
-        raise UserInputError(f"{path}: {exc}") from None
     except OSError as exc:
         raise UserInputError(f"{path}: cannot be read: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - python-can raises format-specific errors
+        raise UserInputError(f"{path}: not readable as {path.suffix or 'a log'}: "
+                             f"{type(exc).__name__}: {exc}") from None
     fmt = _inner_suffix(path).lstrip(".") or "python-can"
     timestamps, ids, dlcs, flags, channels_of = [], [], [], [], []
     data = bytearray()

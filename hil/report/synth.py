@@ -37,6 +37,8 @@ class Truth:
     command_count: int = 0
     latencies: np.ndarray | None = None                 # s, one per command, in time order
     latency_encoder_times: np.ndarray | None = None     # s, the encoder frame each answers
+    repeat_latencies: list = field(default_factory=list)  # s, latency of the answer to each
+    #                                                       repeated encoder frame's first copy
 
 
 @dataclass
@@ -119,6 +121,8 @@ def synth_traffic(duration: float = 2.0, period: float = 1e-3, jitter_std: float
             rows_data.append(enc)
             truth.encoder_repeats += 1
         lat = rng.uniform(*latency)
+        if k in repeat_set:
+            truth.repeat_latencies.append(lat)
         voltage = int(round(1000 * np.sin(k * 0.01)))
         cmd_payload = (voltage & 0xFFFF).to_bytes(2, "little") + bytes([1, counter, 0, 0])
         rows_t.append(t_enc[k] + lat)

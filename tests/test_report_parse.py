@@ -1,0 +1,214 @@
+"""Reading logs: the fast candump parsers agree with python-can, and bad input is counted."""
+import gzip
+
+import can
+import numpy as np
+import pytest
+
+from hil.errors import UserInputError
+from hil.report.bitlength import FLAG_BRS, FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
+from hil.report.logs import read_log, read_log_python_can
+
+T0 = 1712345678.0
+
+
+def _mixed_messages(n=300, seed=4):
+    """Standard, extended, short, empty, remote and FD frames, as python-can messages."""
+    rng = np.random.default_rng(seed)
+    msgs = []
+    for i in range(n):
+        t = T0 + i * 1e-3 + float(rng.uniform(0, 1e-4))
+        kind = i % 10
+        if kind == 7:
+            msgs.append(can.Message(timestamp=t, arbitration_id=int(rng.integers(0, 1 << 29)),
+                                    is_extended_id=True, data=bytes(rng.integers(0, 256, 5).tolist()),
+                                    channel="vcan0"))
+        elif kind == 8:
+            msgs.append(can.Message(timestamp=t, arbitration_id=0x123, is_extended_id=False,
+                                    is_remote_frame=True, dlc=0, channel="vcan0"))
+        elif kind == 9:
+            msgs.append(can.Message(timestamp=t, arbitration_id=0x124, is_extended_id=False,
+                                    is_fd=True, bitrate_switch=True,
+                                    data=bytes(range(12)), channel="vcan0"))
+        else:
+            size = 8 if kind < 5 else kind - 5  # 8-byte frames mostly, some 0..1 bytes
+            msgs.append(can.Message(timestamp=t, arbitration_id=int(rng.integers(0, 0x800)),
+                                    is_extended_id=False,
+                                    data=bytes(rng.integers(0, 256, size).tolist()),
+                                    channel="vcan0"))
+    return msgs
+
+
+def _write(path, msgs, writer):
+    with writer(str(path)) as w:
+        for m in msgs:
+            w.on_message_received(m)
+
+
+def _expected(msgs):
+    ts = np.array([m.timestamp for m in msgs])
+    ids = np.array([m.arbitration_id for m in msgs])
+    dlc = np.array([0 if m.is_remote_frame else len(m.data) for m in msgs])
+    flags = np.array([(FLAG_EXTENDED if m.is_extended_id else 0)
+                      | (FLAG_REMOTE if m.is_remote_frame else 0)
+                      | (FLAG_FD if m.is_fd else 0)
+                      | (FLAG_BRS if m.bitrate_switch else 0) for m in msgs])
+    return ts, ids, dlc, flags
+
+
+def test_fast_path_agrees_with_python_can_on_python_can_log(tmp_path):
+    msgs = _mixed_messages()
+    path = tmp_path / "mixed.log"
+    _write(path, msgs, can.CanutilsLogWriter)
+    fast = read_log(path)
+    slow = read_log_python_can(path)
+    assert fast.format == "candump-log" and slow.format == "log"
+    assert len(fast) == len(slow) == len(msgs)
+    for name in ("can_id", "dlc", "data", "flags", "position"):
+        assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+    # python-can's float timestamps carry ~0.2 us of float64 rounding at 1.7e9 s; ours are exact
+    assert np.abs((fast.origin + fast.timestamp) - (slow.origin + slow.timestamp)).max() < 1e-6
+    ts, ids, dlc, flags = _expected(msgs)
+    assert np.abs(fast.origin + fast.timestamp - ts).max() <= 0.5e-6 + 1e-9  # 6 decimals written
+    assert np.array_equal(fast.can_id, ids) and np.array_equal(fast.dlc, dlc)
+    assert np.array_equal(fast.flags, flags)
+    for k, m in enumerate(msgs):
+        if not m.is_remote_frame:
+            n = min(len(m.data), 8)
+            assert bytes(fast.data[k, :n]) == bytes(m.data[:n])
+    assert fast.issue_counts == {}
+
+
+def test_asc_through_python_can(tmp_path):
+    msgs = [m for m in _mixed_messages() if not m.is_fd]
+    path = tmp_path / "mixed.asc"
+    _write(path, msgs, can.ASCWriter)
+    log = read_log(path)
+    assert log.format == "asc" and log.position_unit == "record" and len(log) == len(msgs)
+    ts, ids, _, _ = _expected(msgs)
+    rel = log.origin + log.timestamp
+    assert np.abs((rel - rel[0]) - (ts - ts[0])).max() < 1.5e-6  # ASC: relative, 6 decimals
+    assert np.array_equal(log.can_id, ids)
+    data_frames = [k for k, m in enumerate(msgs) if not m.is_remote_frame]
+    assert all(bytes(log.data[k, :len(msgs[k].data)]) == bytes(msgs[k].data) for k in data_frames)
+
+
+def test_gzipped_candump_log(tmp_path):
+    msgs = _mixed_messages(50)
+    plain = tmp_path / "a.log"
+    _write(plain, msgs, can.CanutilsLogWriter)
+    packed = tmp_path / "a.log.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    a, b = read_log(plain), read_log(packed)
+    assert np.array_equal(a.data, b.data) and np.array_equal(a.timestamp, b.timestamp)
+
+
+CANDUMP_TA = """\
+ (1712345678.000100)  vcan0  030   [8]  00 11 22 33 44 55 66 77
+ (1712345678.000350)  vcan0  020   [8]  E8 03 01 2A 00 00 2A 9C
+ (1712345678.000400)  vcan0  701   [1]  05
+ (1712345678.000500)  vcan0  12345678   [2]  AB CD
+ (1712345678.000600)  vcan0  123   [3]  remote request
+ (1712345678.000700)  vcan0  030   [0]
+ (1712345678.001100)  vcan0  030   [8]  01 11 22 33 44 55 66 77   '.."3DUfw'
+"""
+
+
+def test_candump_ta_text(tmp_path):
+    path = tmp_path / "dump.txt"
+    path.write_text(CANDUMP_TA)
+    log = read_log(path)
+    assert log.format == "candump-text" and len(log) == 7 and log.issue_counts == {}
+    assert log.origin == 1712345678.0
+    assert log.timestamp.tolist() == pytest.approx([1e-4, 3.5e-4, 4e-4, 5e-4, 6e-4, 7e-4, 1.1e-3],
+                                                   abs=1e-12)
+    assert log.can_id.tolist() == [0x030, 0x020, 0x701, 0x12345678, 0x123, 0x030, 0x030]
+    assert log.dlc.tolist() == [8, 8, 1, 2, 3, 0, 8]
+    assert bytes(log.data[1]) == bytes.fromhex("E803012A00002A9C")
+    assert bytes(log.data[3, :2]) == b"\xab\xcd"
+    assert log.flags.tolist() == [0, 0, 0, FLAG_EXTENDED, FLAG_REMOTE, 0, 0]
+    assert bytes(log.data[6]) == bytes.fromhex("0111223344556677")
+
+
+def test_candump_ta_many_lines_use_the_vectorised_path(tmp_path):
+    # enough lines for the template path; same content as the per-line parser would give
+    lines = [f" ({1712345678 + k // 1000}.{(k % 1000) * 1000:06d})  can1  {0x30 + k % 3:03X}   [8]  "
+             + " ".join(f"{(k * 7 + j) & 0xFF:02X}" for j in range(8)) for k in range(3000)]
+    path = tmp_path / "dump.txt"
+    path.write_text("\n".join(lines) + "\n")
+    log = read_log(path)
+    assert len(log) == 3000 and log.channels == ["can1"]
+    assert np.allclose(log.timestamp, np.arange(3000) * 1e-3, atol=1e-12, rtol=0)
+    assert log.can_id.tolist() == [0x30 + k % 3 for k in range(3000)]
+    assert all(log.data[k].tolist() == [(k * 7 + j) & 0xFF for j in range(8)] for k in (0, 1234))
+
+
+def _good_lines(n, start=0):
+    return [f"({T0 + (start + k) * 1e-3:.6f}) vcan0 030#{k & 0xFF:02X}00000000000000"
+            for k in range(n)]
+
+
+def test_bad_lines_are_counted_with_line_numbers(tmp_path):
+    lines = _good_lines(200)
+    lines[10] = "this is not a frame"
+    lines[20] = "(1712345678.020000) vcan0 030#0011X"  # bad hex
+    lines[30] = ""  # empty lines are skipped silently, as candump and python-can do
+    lines[50] = f"({T0 + 0.040:.6f}) vcan0 030#0000000000000000"  # 10 ms backwards
+    text = "\n".join(lines) + "\n" + f"({T0 + 0.2:.6f}) vcan0 030#00112233"  # truncated, no \n
+    path = tmp_path / "bad.log"
+    path.write_text(text)
+    log = read_log(path)
+    where = {(i.kind, i.where) for i in log.issues}
+    assert ("not_a_frame", 11) in where and ("not_a_frame", 21) in where
+    assert ("backwards", 51) in where  # line 51 is 10 ms before line 50
+    assert log.issue_counts["backwards"] == 1
+    assert log.issue_counts["not_a_frame"] == 2
+    # the unfinished last line still parses (4 bytes): a DBC length check catches it
+    assert len(log) == 200 - 3 + 1
+    assert log.position[-1] == 201
+
+
+def test_truncated_last_line_that_is_not_a_frame(tmp_path):
+    path = tmp_path / "cut.log"
+    path.write_text("\n".join(_good_lines(100)) + "\n(1712345678.1000")
+    log = read_log(path)
+    assert log.issue_counts == {"truncated": 1} and len(log) == 100
+    assert log.issues[0].where == 101
+
+
+def test_empty_and_unreadable_files(tmp_path):
+    empty = tmp_path / "empty.log"
+    empty.write_text("")
+    log = read_log(empty)
+    assert len(log) == 0 and log.issue_counts == {"empty_file": 1}
+    with pytest.raises(UserInputError, match="missing.log: log file not found"):
+        read_log(tmp_path / "missing.log")
+    with pytest.raises(UserInputError, match="is a folder"):
+        read_log(tmp_path)
+    garbage = tmp_path / "noise.bin"
+    garbage.write_bytes(bytes(range(256)) * 10)
+    with pytest.raises(UserInputError, match="noise.bin: not a CAN log"):
+        read_log(garbage)
+    bad_blf = tmp_path / "broken.blf"
+    bad_blf.write_bytes(b"not a blf file at all" * 10)
+    with pytest.raises(UserInputError, match="broken.blf"):
+        read_log(bad_blf)
+
+
+def test_mixed_templates_two_channels_and_extended(tmp_path):
+    lines = []
+    for k in range(400):
+        t = f"{T0 + k * 1e-3:.6f}"
+        lines.append(f"({t}) vcan0 030#{k & 0xFF:02X}11223344556677")
+        lines.append(f"({t}) can10 1ABCDEF0#{k & 0xFF:02X}11")
+        lines.append(f"({t}) vcan0 20000080#0000000000000000")  # error frame
+    path = tmp_path / "mixed.log"
+    path.write_text("\r\n".join(lines) + "\r\n")  # CRLF too
+    fast = read_log(path)
+    slow = read_log_python_can(path)
+    assert len(fast) == 1200 and fast.issue_counts == {}
+    assert sorted(fast.channels) == ["can10", "vcan0"]
+    assert np.array_equal(fast.can_id[fast.flags & FLAG_ERROR == 0],
+                          slow.can_id[slow.flags & FLAG_ERROR == 0])
+    assert (fast.flags[2::3] & FLAG_ERROR).all() and (slow.flags[2::3] & FLAG_ERROR).all()
+    assert fast.dlc[1::3].tolist() == [2] * 400
