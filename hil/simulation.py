@@ -199,7 +199,14 @@ def simulate(bench_params: BenchParams, controller, duration: float,
             progress(1000)
     signals = {name: np.asarray(col, dtype=float) for name, col in cols.items()}
     lead = float(getattr(diff, "lead", period))
+    if has_gains and n:
+        dyn = {name: {"initial": float(col[0]), "final": float(col[-1]),
+                      "min": float(min(col)), "max": float(max(col))}
+               for name, col in (("lambda0", c_l0), ("lambda1", c_l1), ("lambda2", c_l2))}
+    else:
+        dyn = None
     info = {"substeps": plant.substeps, "pressure_clamps": plant.pressure_clamps,
+            "dynamic_gains": dyn,
             "differentiator": diff.settings() if hasattr(diff, "settings") else repr(diff),
             "delay_periods": delay_periods,
             "seed": bench_params.sensors.seed if seed is None else seed}

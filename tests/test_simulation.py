@@ -20,6 +20,8 @@ def test_test1_position_error_below_quarter_millimetre(diff):
     assert crit["max_position_error"] <= 0.25e-3, crit
     assert crit["faults"] == 0 and crit["end_stop_samples"] == 0
     assert result.info["pressure_clamps"] == 0
+    for p in (result["p1"], result["p2"]):  # strictly inside (p_T, p_P) all along
+        assert p.min() > BENCH.tank_pressure and p.max() < BENCH.supply_pressure
     # it really tracked: the reference moved +-30 mm and the rod followed it
     assert np.ptp(result["y"]) > 0.055
     # estimates near the truth (velocity within 1 cm/s)
@@ -92,3 +94,18 @@ def test_simulate_cli_bad_input_exits_2_naming_the_problem(tmp_path):
     bad.write_text(DEFAULT_PATH.read_text().replace("moving_mass = 5.9", "moving_mass = -1.0"))
     result = runner.invoke(cli.cli, ["simulate", "--bench", str(bad), "--out", str(tmp_path)])
     assert result.exit_code == 2 and "cylinder.moving_mass" in result.output
+
+
+@pytest.mark.parametrize("spool", ["first_order", "second_order"])
+def test_closed_loop_with_spool_dynamics_stays_stable(spool):
+    """The law assumes the paper's static valve; a real spool with ~200 Hz bandwidth (first
+    order, 0.8 ms) or 1500 rad/s (second order) adds lag under the 400 rad/s loop. Measured here:
+    test 1 with 2OD still tracks, with a larger error than the static valve's."""
+    from bench_sim.params import with_changes
+
+    bench = with_changes(BENCH, spool_model=spool)
+    result = run_scenario(bench, CFG, "test1", "2od", duration=2.0)
+    crit = result.criteria(1.0)
+    static = run_scenario(BENCH, CFG, "test1", "2od", duration=2.0).criteria(1.0)
+    assert crit["max_position_error"] < 1e-3, crit
+    assert crit["max_position_error"] > static["max_position_error"]
