@@ -109,6 +109,8 @@ class ControlOptions:
             None = off.
         phase_s: realtime: start the clock this long after the first encoder frame (s); None =
             start at once.
+        fresh_wait_s: realtime: how long after the wake to wait for this period's sensor frames
+            before computing on the previous ones (s); 0 = never wait.
         lockstep_timeout_s: lockstep: wall time to wait for the bench's frames before advancing
             one tick anyway (a stall; lets the timeouts trip).
         jitter_path, signals_path, summary_path: output files (None = not written).
@@ -128,7 +130,8 @@ class ControlOptions:
     heartbeat_period_s: float = 0.1
     bench_heartbeat_timeout_s: float | None = 0.5
     lockstep_timeout_s: float = 2.0
-    phase_s: float | None = 0.25e-3
+    phase_s: float | None = 0.05e-3
+    fresh_wait_s: float = 0.4e-3
     jitter_path: Path | None = None
     signals_path: Path | None = None
     summary_path: Path | None = None
@@ -250,6 +253,24 @@ class ControlNode:
             if msg is None:
                 return
             self._handle(msg, now_ns)
+
+    def _wait_fresh(self, until_ns: int) -> None:
+        """Realtime: after the wake, wait (bounded) for this period's encoder and pressure frames.
+
+        The deadline stays absolute (the wake is on the 1 ms grid); this only avoids computing on
+        a sample one period old when the bench's frame is a few tens of microseconds late: one
+        period of delay is more than the paper's gains tolerate (docs/hil.md, "delay margin").
+        """
+        recv = self.bus.recv
+        monotonic_ns = time.monotonic_ns
+        while not (self._enc_new and self._prs_new):
+            remaining = until_ns - monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = recv(remaining * 1e-9)
+            if msg is None:
+                return
+            self._handle(msg, until_ns)
 
     def _wait_lockstep(self) -> int:
         """Block until the bench's ChamberPressures-ID frame of the next step; ticks to advance.
@@ -414,6 +435,7 @@ class ControlNode:
         stop = self.stop_event
         soft = opts.soft_limit_m
         duration_ns = int(opts.duration_s * 1e9) if opts.duration_s else None
+        fresh_wait_ns = int(opts.fresh_wait_s * 1e9) if opts.fresh_wait_s else 0
         arm_timeout_ns = int(opts.arm_timeout_s * 1e9) if opts.arm_timeout_s else None
         hb_timeout_ns = (int(opts.bench_heartbeat_timeout_s * 1e9)
                          if opts.bench_heartbeat_timeout_s else None)
@@ -437,18 +459,24 @@ class ControlNode:
                     clock.wait()
                 wake = clock.wait()
                 skipped = advance - 1
+                rx_done = monotonic_ns()
             else:
                 wake = clock.wait()
                 skipped = clock.tick - last_tick - 1
                 last_tick = clock.tick
                 self._drain(wake)
+                if fresh_wait_ns and not (self._enc_new and self._prs_new):
+                    self._wait_fresh(wake + fresh_wait_ns)
+                rx_done = monotonic_ns()
             c0 = perf_ns()
             if self._enc_new:
                 self._enc_new = False
                 self.enc_seen_ns = wake
                 fresh = 1
+                age = (time_ns() - int(self.enc_timestamp * 1e9)) if not lockstep else 0
             else:
                 fresh = 0
+                age = wake - self.enc_seen_ns if self.enc_seen_ns >= 0 else -1
             if self._prs_new:
                 self._prs_new = False
                 self.prs_seen_ns = wake
@@ -497,10 +525,6 @@ class ControlNode:
                 sup.deadline(wake, cycle, late)
             self._heartbeat(wake)
             if jitter is not None:
-                if fresh:
-                    age = (time_ns() - int(self.enc_timestamp * 1e9)) if not lockstep else 0
-                else:
-                    age = wake - self.enc_seen_ns if self.enc_seen_ns >= 0 else -1
                 jitter.record(cycle, clock.tick, clock.planned_ns, wake, c1 - c0,
                               send if not lockstep else wake, age, self.enc_counter, skipped,
                               1 if late else 0, int(sup.state))
@@ -510,7 +534,7 @@ class ControlNode:
                 rec["cycle"][i] = cycle
                 rec["t"][i] = (wake - t0) * 1e-9
                 rec["t_ref"][i] = t_ref
-                rec["wall_ns"][i] = monotonic_ns() if lockstep else wake
+                rec["wall_ns"][i] = rx_done
                 rec["y_meas"][i] = y
                 rec["p1"][i] = p1
                 rec["p2"][i] = p2

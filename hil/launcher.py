@@ -57,7 +57,8 @@ RUN_SCHEMA = {
         "bench_heartbeat_timeout_s": Field(float, unit="s", min=0.0, default=0.5,
                                            doc="0 = off"),
         "spin_s": Field(float, unit="s", min=0.0, default=150e-6),
-        "phase_s": Field(float, unit="s", min=0.0, default=250e-6),
+        "phase_s": Field(float, unit="s", min=0.0, default=50e-6),
+        "fresh_wait_s": Field(float, unit="s", min=0.0, default=400e-6),
     },
     "bench": {
         "valve_timeout_s": Field(float, unit="s", min=0.0, min_exclusive=True, default=5e-3),
@@ -552,7 +553,8 @@ def control_node_from_settings(bus, codecs, controller, settings, clock_name, pe
                            ramp_in_s=ctl["ramp_in_s"], soft_limit_m=ctl["soft_limit_m"],
                            heartbeat_period_s=ctl["heartbeat_period_s"],
                            bench_heartbeat_timeout_s=ctl["bench_heartbeat_timeout_s"] or None,
-                           phase_s=ctl["phase_s"], jitter_path=jitter_path,
+                           phase_s=ctl["phase_s"], fresh_wait_s=ctl["fresh_wait_s"],
+                           jitter_path=jitter_path,
                            signals_path=signals_path, summary_path=summary_path,
                            physical=physical, firmware=firmware))
 
