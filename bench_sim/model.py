@@ -272,6 +272,7 @@ class Plant:
         self._rhs = _rhs_for(params)
         self.substeps = int(substeps) if substeps else choose_substeps(params)
         self.period = params.period
+        self._h = self.period / self.substeps
         self._u_max = params.rated_voltage
         self._p_min = params.tank_pressure
         self._p_max = params.supply_pressure
@@ -308,7 +309,9 @@ class Plant:
     def step(self, u: float, dt: float | None = None) -> None:
         """Advance by one period (or ``dt`` s) with the valve command ``u`` (V) held constant.
 
-        ``u`` is saturated at the rated voltage (the valve amplifier's limit); a non-finite ``u``
+        With ``dt``, the substep count is chosen so that no substep is longer than the nominal
+        ``period / substeps`` (a 20 ms late cycle is integrated as stably as a 1 ms one); a
+        ``dt <= 0`` does nothing. ``u`` is saturated at the rated voltage (the valve amplifier's limit); a non-finite ``u``
         is treated as 0 V (a centred spool), never integrated.
         """
         if not (u == u) or u in (math.inf, -math.inf):  # NaN or inf: centre the spool
@@ -318,8 +321,16 @@ class Plant:
         elif u < -self._u_max:
             u = -self._u_max
         self.u = u
-        n = self.substeps
-        h = (self.period if dt is None else dt) / n
+        if dt is None:
+            n = self.substeps
+            h = self._h
+        else:
+            # Any dt (a late or early period): never a substep longer than the nominal one, so
+            # RK4 stays inside its stability limits however long the step.
+            if not dt > 0.0:
+                return
+            n = max(1, math.ceil(dt / self._h - 1e-9))
+            h = dt / n
         h2 = 0.5 * h
         h6 = h / 6.0
         f = self._rhs

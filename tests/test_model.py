@@ -253,3 +253,22 @@ def test_sensors():
     # the paper's point: the accelerometer's error is of the order of the test accelerations
     offsets = [abs(Accelerometer(seed=s).offset) for s in range(50)]
     assert np.median(offsets) > 2.0  # m/s^2; test 2 peaks at 2 m/s^2
+
+
+def test_long_or_split_steps_keep_the_substep_and_the_solution():
+    """A late cycle (dt = 23 ms in one call) must integrate like 23 nominal periods, and a period
+    split in pieces like one period: the substep never exceeds the nominal one."""
+    a, b, c = Plant(BENCH), Plant(BENCH), Plant(BENCH)
+    for _ in range(23):
+        a.step(2.0)
+    b.step(2.0, dt=0.023)
+    for _ in range(23):
+        c.step(2.0, dt=0.0004)
+        c.step(2.0, dt=0.0006)
+    # same substep: the same numbers up to rounding
+    assert abs(b.y - a.y) < 1e-12 and abs(b.p1 - a.p1) < 1e-3 and abs(b.t - a.t) < 1e-12
+    # other (shorter) substeps: equal within RK4's truncation error (~1e-8 m, see above)
+    assert abs(c.y - a.y) < 1e-7 and abs(c.p1 - a.p1) < 100.0 and abs(c.t - a.t) < 1e-12
+    t_before, y_before = a.t, a.y
+    a.step(2.0, dt=0.0)
+    assert a.t == t_before and a.y == y_before  # dt <= 0 does nothing
