@@ -23,7 +23,8 @@ from hil.paths import FIRMWARE
 
 __all__ = ["PRECISIONS", "library_path", "build", "load", "FirmwareFrames", "FirmwareGuard",
            "FirmwareDifferentiator", "FirmwareTrajectory", "FirmwareController",
-           "FirmwareSupervisor", "law_vector", "CONTROLLER_OUTPUTS", "CYCLE_OUTPUTS"]
+           "FirmwareSupervisor", "FirmwareNode", "law_vector", "CONTROLLER_OUTPUTS",
+           "NODE_OUTPUTS", "NODE_INPUTS"]
 
 #: precision name -> shared library file name under firmware_ref/build/
 PRECISIONS = {"double": "libhilfw.so", "single": "libhilfw_f32.so"}
@@ -143,6 +144,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hilfw_traj_step": (b, [vp, d, d, d, d]),
         "hilfw_traj_steps": (b, [vp, i32, dp, dp, d]),
         "hilfw_traj_run": (None, [vp, dp, size, dp]),
+        "hilfw_traj_set_ramp_in": (b, [vp, d, d]),
+        "hilfw_ctl_set_trajectory": (None, [vp, vp]),
         "hilfw_law_run": (None, [dp, dp, size, dp]),
         "hilfw_ctl_init_d": (b, [vp, dp, vp, vp, d]),
         "hilfw_ctl_reset": (None, [vp]),
@@ -156,7 +159,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hilfw_sup_rearm": (b, [vp, ctypes.c_int64, ctypes.c_int64]),
         "hilfw_sup_trip": (b, [vp, i32, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]),
         "hilfw_sup_stop": (None, [vp, ctypes.c_int64, ctypes.c_int64]),
-        "hilfw_cycle_run": (None, [vp, vp, i64p, dp, size, dp]),
+        "hilfw_node_sizeof": (size, []),
+        "hilfw_node_init_d": (None, [vp, vp, dp, dp]),
+        "hilfw_node_run": (None, [vp, i64p, dp, size, dp]),
         "hilfw_crc8": (u8, [_c_uint8_p, ctypes.c_size_t]),
         "hilfw_frame_crc": (u8, [u32, _c_uint8_p]),
         "hilfw_frame_signal_count": (i32, [u32]),
@@ -402,6 +407,10 @@ class FirmwareTrajectory:
         self.lib = lib = load(precision)
         self._state = st = _opaque(lib.hilfw_traj_sizeof())
         tr = trajectory
+        ramp = None
+        if _is_ramp_in(tr):  # hil.control_process.RampIn: a smoothed step, then the reference
+            ramp = (tr._step.initial, tr.ramp_s)
+            tr = tr.trajectory
         if isinstance(tr, T.Sine):
             ok = lib.hilfw_traj_sine(st, tr.amplitude, tr.frequency, tr.ramp_time, tr.offset,
                                      tr.phase)
@@ -424,6 +433,8 @@ class FirmwareTrajectory:
         if not ok:
             raise UserInputError(f"the firmware rejected the trajectory {tr!r} (too many terms "
                                  "or levels, or a non-finite setting)")
+        if ramp is not None and not lib.hilfw_traj_set_ramp_in(st, *ramp):
+            raise UserInputError(f"the firmware rejected the ramp-in {ramp!r}")
 
     def run(self, times):
         """(N, 4) array of (y, v, a, jerk) at the given times (s)."""
@@ -433,6 +444,12 @@ class FirmwareTrajectory:
         out = np.empty((t.size, 4))
         self.lib.hilfw_traj_run(self._state, tp, t.size, out.ctypes.data_as(_c_double_p))
         return out
+
+
+def _is_ramp_in(tr) -> bool:
+    """True for a hil.control_process.RampIn (checked by shape, to keep this import-light)."""
+    return type(tr).__name__ == "RampIn" and hasattr(tr, "trajectory") and hasattr(tr, "_step") \
+        and hasattr(tr, "ramp_s")
 
 
 #: hil.backstepping.LawParams fields, in the order of the firmware's 16-double law vector.
@@ -449,8 +466,11 @@ def law_vector(law) -> ctypes.Array:
 #: Names of the controller outputs (hilfw_ctl_outputs order); the Controller attributes.
 CONTROLLER_OUTPUTS = ("u", "u_unsat", "y_est", "v_est", "a_est", "y_ref", "v_ref", "a_ref",
                       "j_ref", "e1", "fault", "saturated", "lambda0", "lambda1", "lambda2")
-#: Names of the columns of :meth:`FirmwareController.run_cycles`.
-CYCLE_OUTPUTS = ("u_sent", "state", "fault_code", "detail") + CONTROLLER_OUTPUTS
+#: Names of the columns of :meth:`FirmwareNode.run`.
+NODE_OUTPUTS = ("u", "enable", "state", "fault_code", "detail", "t_ref") + CONTROLLER_OUTPUTS
+#: Columns of the per-cycle input rows of :meth:`FirmwareNode.run`.
+NODE_INPUTS = ("enc_new", "y", "prs_new", "p1", "p2", "late", "bench_hb_state", "bench_hb_fault",
+               "rearm")
 
 
 class FirmwareController:
@@ -480,7 +500,7 @@ class FirmwareController:
         self.lib = lib = load(precision)
         self.precision = precision
         self.law = law
-        self.trajectory = trajectory
+        self._trajectory = trajectory
         self.period = float(period)
         self.differentiator = FirmwareDifferentiator.from_python(differentiator, precision)
         self._traj = FirmwareTrajectory(trajectory, precision)
@@ -508,6 +528,19 @@ class FirmwareController:
         return cls(controller.law, controller.differentiator, controller.trajectory,
                    controller.period, precision)
 
+    @property
+    def trajectory(self):
+        """The reference (a hil.trajectory object, or the control process's RampIn)."""
+        return self._trajectory
+
+    @trajectory.setter
+    def trajectory(self, trajectory) -> None:
+        """Replace the reference (the control process does it when it arms); state is kept."""
+        traj = FirmwareTrajectory(trajectory, self.precision)
+        self.lib.hilfw_ctl_set_trajectory(self._state, traj._state)
+        self._traj = traj
+        self._trajectory = trajectory
+
     def reset(self) -> None:
         """Restart (differentiator reset, outputs zeroed)."""
         self.lib.hilfw_ctl_reset(self._state)
@@ -532,29 +565,6 @@ class FirmwareController:
         self._outputs(self._state, self._out)
         return out
 
-    def run_cycles(self, supervisor: "FirmwareSupervisor", times, values):
-        """Full control cycles (supervisor check, control step, output guard, deadline count).
-
-        Args:
-            supervisor: the firmware supervisor (its state carries over between calls).
-            times: (N, 4) int64 rows (now_ns, cycle, encoder_rx_ns, pressure_rx_ns).
-            values: (N, 5) rows (t s, y_meas m, p1 Pa, p2 Pa, late 0/1).
-
-        Returns:
-            (N, 19) array, columns :data:`CYCLE_OUTPUTS`.
-        """
-        import numpy as np
-
-        ti, tp = _as_c(times, np.int64)
-        va, vp = _as_c(values)
-        if ti.shape != (va.shape[0], 4) or va.ndim != 2 or va.shape[1] != 5:
-            raise ValueError(f"times must be (N, 4) and values (N, 5), got {ti.shape}, {va.shape}")
-        out = np.empty((va.shape[0], len(CYCLE_OUTPUTS)))
-        self.lib.hilfw_cycle_run(self._state, supervisor._state, tp, vp, va.shape[0],
-                                 out.ctypes.data_as(_c_double_p))
-        self._outputs(self._state, self._out)
-        return out
-
     @property
     def fault_count(self) -> int:
         return self.lib.hilfw_ctl_fault_count(self._state)
@@ -573,6 +583,13 @@ for _i, _name in enumerate(CONTROLLER_OUTPUTS[:12]):
 del _i, _name
 
 
+def _sup_vector(c) -> ctypes.Array:
+    return _doubles([c.encoder_timeout_s, c.pressure_timeout_s, c.position_min_m,
+                     c.position_max_m, c.pressure_min_pa, c.pressure_max_pa,
+                     c.max_consecutive_misses, 1.0 if c.recovery == "auto" else 0.0,
+                     c.auto_rearm_s])
+
+
 class FirmwareSupervisor:
     """The firmware's watchdog and state machine (mirror of :class:`hil.rt.states.Supervisor`).
 
@@ -588,10 +605,7 @@ class FirmwareSupervisor:
         self.config = c
         self.lib = lib = load(precision)
         self._state = _opaque(lib.hilfw_sup_sizeof())
-        lib.hilfw_sup_init_d(self._state, _doubles([
-            c.encoder_timeout_s, c.pressure_timeout_s, c.position_min_m, c.position_max_m,
-            c.pressure_min_pa, c.pressure_max_pa, c.max_consecutive_misses,
-            1.0 if c.recovery == "auto" else 0.0, c.auto_rearm_s]))
+        lib.hilfw_sup_init_d(self._state, _sup_vector(c))
         self._status = (ctypes.c_int64 * 6)()
 
     def arm(self, now_ns: int, cycle: int = 0) -> bool:
@@ -611,3 +625,56 @@ class FirmwareSupervisor:
         self.lib.hilfw_sup_status(self._state, self._status)
         keys = ("state", "fault", "detail", "active", "consecutive_misses", "n_events")
         return dict(zip(keys, list(self._status)))
+
+
+class FirmwareNode:
+    """The firmware's control node decisions (firmware_ref/include/hilfw/node.h), for SIL tests.
+
+    What the Linux program runs each cycle between its socket and its clock: arming after
+    plausible frames, supervisor, ramp-in, soft limit, bench heartbeat timeout, control step,
+    output guard. Mirrors :class:`hil.control_process.ControlNode`'s loop.
+
+    Args:
+        controller: a :class:`FirmwareController` (copied into the node).
+        watchdog: :class:`hil.rt.states.WatchdogConfig` (None: defaults).
+        options: :class:`hil.control_process.ControlOptions` (None: defaults); the fields used:
+            arm, arm_after, ramp_in_s, ramp_in_threshold_m, soft_limit_m,
+            bench_heartbeat_timeout_s.
+        lockstep: no deadline accounting (as the Python node under a lockstep clock).
+    """
+
+    def __init__(self, controller: FirmwareController, watchdog=None, options=None,
+                 lockstep: bool = False):
+        from hil.control_process import ControlOptions
+        from hil.rt.states import WatchdogConfig
+
+        o = options or ControlOptions()
+        self.lib = lib = controller.lib
+        self._state = _opaque(lib.hilfw_node_sizeof())
+        lib.hilfw_node_init_d(self._state, controller._state,
+                              _sup_vector(watchdog or WatchdogConfig()), _doubles([
+                                  1.0 if o.arm else 0.0, o.arm_after, o.ramp_in_s,
+                                  o.ramp_in_threshold_m, o.soft_limit_m or 0.0,
+                                  o.bench_heartbeat_timeout_s or 0.0, 1.0 if lockstep else 0.0]))
+
+    def run(self, times, values):
+        """Cycles in one C call.
+
+        Args:
+            times: (N, 2) int64 rows (wake_ns, cycle).
+            values: (N, 9) rows, columns :data:`NODE_INPUTS` (a frame's value is used only when
+                its ``*_new`` flag is 1; ``bench_hb_state`` -1 when no heartbeat arrived).
+
+        Returns:
+            (N, 21) array, columns :data:`NODE_OUTPUTS`.
+        """
+        import numpy as np
+
+        ti, tp = _as_c(times, np.int64)
+        va, vp = _as_c(values)
+        if ti.ndim != 2 or ti.shape[1] != 2 or va.shape != (ti.shape[0], len(NODE_INPUTS)):
+            raise ValueError(f"times must be (N, 2) and values (N, {len(NODE_INPUTS)}), got "
+                             f"{ti.shape}, {va.shape}")
+        out = np.empty((ti.shape[0], len(NODE_OUTPUTS)))
+        self.lib.hilfw_node_run(self._state, tp, vp, ti.shape[0], out.ctypes.data_as(_c_double_p))
+        return out

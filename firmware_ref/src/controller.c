@@ -20,6 +20,11 @@ bool hilfw_ctl_init(hilfw_controller *c, const hilfw_law *law, const hilfw_diff 
     return true;
 }
 
+void hilfw_ctl_set_trajectory(hilfw_controller *c, const hilfw_trajectory *trajectory)
+{
+    c->trajectory = *trajectory;
+}
+
 void hilfw_ctl_reset(hilfw_controller *c)
 {
     hilfw_diff_reset(&c->diff);
@@ -92,21 +97,5 @@ hilfw_real hilfw_ctl_step_with_estimates(hilfw_controller *c, hilfw_real t, hilf
         c->saturated = false;
     }
     c->u = u;
-    return u;
-}
-
-hilfw_real hilfw_cycle(hilfw_controller *c, hilfw_supervisor *s, const hilfw_cycle_input *in)
-{
-    hilfw_real u;
-    hilfw_sup_check(s, in->now_ns, in->cycle, in->encoder_rx_ns, in->pressure_rx_ns, in->y_meas,
-                    in->p1_meas, in->p2_meas);
-    u = hilfw_ctl_step(c, (hilfw_real)in->t, (hilfw_real)in->y_meas, (hilfw_real)in->p1_meas,
-                       (hilfw_real)in->p2_meas);
-    if (c->fault && s->active) {
-        /* a non-finite input or result: the controller returned 0 V; stop driving the valve */
-        hilfw_sup_trip(s, HILFW_FAULT_NONFINITE_OUTPUT, in->now_ns, in->cycle, 0);
-    }
-    u = hilfw_sup_output(s, u, in->now_ns, in->cycle);
-    hilfw_sup_deadline(s, in->now_ns, in->cycle, in->late);
     return u;
 }

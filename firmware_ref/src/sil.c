@@ -179,26 +179,56 @@ void hilfw_sup_status(const hilfw_supervisor *s, int64_t out[6])
     out[5] = (int64_t)s->n_events;
 }
 
-void hilfw_cycle_run(hilfw_controller *c, hilfw_supervisor *s, const int64_t *times,
-                     const double *values, size_t n, double *out)
+size_t hilfw_node_sizeof(void)
+{
+    return sizeof(hilfw_node);
+}
+
+void hilfw_node_init_d(hilfw_node *n, const hilfw_controller *ctl,
+                       const double sup_cfg[HILFW_SUP_N_CONFIG],
+                       const double opt[HILFW_NODE_N_OPTIONS])
+{
+    hilfw_supervisor tmp;
+    hilfw_node_options o;
+    hilfw_sup_init_d(&tmp, sup_cfg);
+    o.auto_arm = opt[0] != 0.0;
+    o.arm_after = (int32_t)opt[1];
+    o.ramp_in_s = opt[2];
+    o.ramp_in_threshold_m = opt[3];
+    o.soft_limit_m = opt[4];
+    o.bench_heartbeat_timeout_s = opt[5];
+    o.lockstep = opt[6] != 0.0;
+    hilfw_node_init(n, ctl, &tmp.config, &o);
+}
+
+void hilfw_node_run(hilfw_node *n, const int64_t *times, const double *values, size_t count,
+                    double *out)
 {
     size_t k;
-    for (k = 0; k < n; ++k) {
-        hilfw_cycle_input in;
-        double *o = &out[k * HILFW_CYCLE_N_OUT];
-        in.now_ns = times[4 * k];
-        in.cycle = times[4 * k + 1];
-        in.encoder_rx_ns = times[4 * k + 2];
-        in.pressure_rx_ns = times[4 * k + 3];
-        in.t = values[5 * k];
-        in.y_meas = values[5 * k + 1];
-        in.p1_meas = values[5 * k + 2];
-        in.p2_meas = values[5 * k + 3];
-        in.late = values[5 * k + 4] != 0.0;
-        o[0] = (double)hilfw_cycle(c, s, &in);
-        o[1] = (double)s->state;
-        o[2] = (double)s->fault;
-        o[3] = (double)s->detail;
-        hilfw_ctl_outputs(c, &o[4]);
+    for (k = 0; k < count; ++k) {
+        const int64_t wake = times[2 * k], cycle = times[2 * k + 1];
+        const double *v = &values[HILFW_NODE_N_IN * k];
+        double *o = &out[HILFW_NODE_N_OUT * k];
+        if (v[0] != 0.0) {
+            hilfw_node_encoder(n, v[1]);
+        }
+        if (v[2] != 0.0) {
+            hilfw_node_pressures(n, v[3], v[4]);
+        }
+        if (v[6] >= 0.0) {
+            hilfw_node_bench_heartbeat(n, wake, cycle, (uint8_t)v[6], (uint8_t)v[7]);
+        }
+        if (v[8] != 0.0) {
+            n->rearm_request = true;
+        }
+        hilfw_node_cycle(n, wake, cycle);
+        hilfw_node_deadline(n, wake, cycle, v[5] != 0.0);
+        o[0] = (double)n->u;
+        o[1] = (double)n->enable;
+        o[2] = (double)n->sup.state;
+        o[3] = (double)n->sup.fault;
+        o[4] = (double)n->sup.detail;
+        o[5] = n->t_ref;
+        hilfw_ctl_outputs(&n->ctl, &o[6]);
     }
 }

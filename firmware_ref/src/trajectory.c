@@ -168,7 +168,45 @@ static hilfw_ref eval_step(const hilfw_trajectory *tr, int i, hilfw_real t)
     return r;
 }
 
+static hilfw_ref eval_base(const hilfw_trajectory *tr, hilfw_real t);
+
+bool hilfw_traj_set_ramp_in(hilfw_trajectory *tr, double start_position, double ramp_s)
+{
+    if (!finite(start_position) || !finite(ramp_s)) {
+        return false;
+    }
+    if (ramp_s <= 0.0) {
+        tr->ramp_in_s = HILFW_R(0.0);
+        return true;
+    }
+    tr->ramp_in_s = (hilfw_real)ramp_s;
+    tr->ramp_from = (hilfw_real)start_position;
+    tr->ramp_to = eval_base(tr, HILFW_R(0.0)).y; /* RampIn: target = trajectory.evaluate(0)[0] */
+    return true;
+}
+
 hilfw_ref hilfw_traj_eval(const hilfw_trajectory *tr, hilfw_real t)
+{
+    if (tr->ramp_in_s > HILFW_R(0.0)) {
+        /* RampIn.evaluate: Step(start_position, target, start_time=0, rise_time=ramp_s) */
+        if (t < tr->ramp_in_s) {
+            const hilfw_real T = tr->ramp_in_s;
+            hilfw_real s[4], dy;
+            hilfw_ref r;
+            hilfw_smoothstep((t - HILFW_R(0.0)) / T, s);
+            dy = tr->ramp_to - tr->ramp_from;
+            r.y = tr->ramp_from + dy * s[0];
+            r.v = dy * s[1] / T;
+            r.a = dy * s[2] / (T * T);
+            r.j = dy * s[3] / (T * T * T);
+            return r;
+        }
+        return eval_base(tr, t - tr->ramp_in_s);
+    }
+    return eval_base(tr, t);
+}
+
+static hilfw_ref eval_base(const hilfw_trajectory *tr, hilfw_real t)
 {
     hilfw_ref r;
     switch (tr->kind) {

@@ -4,7 +4,7 @@
  *
  * A non-finite input or a NaN law output never propagates: the step returns 0 V, sets fault and
  * counts it, and (for a non-finite input) does not step the differentiator. What to do about it
- * is the supervisor's call (hilfw/supervisor.h); hilfw_cycle() below composes the two the way the
+ * is the supervisor's call (hilfw/supervisor.h); hilfw/node.h composes the two the way the
  * control process does.
  */
 #ifndef HILFW_CONTROLLER_H
@@ -16,7 +16,6 @@
 #include "hilfw/backstepping.h"
 #include "hilfw/differentiators.h"
 #include "hilfw/real.h"
-#include "hilfw/supervisor.h"
 #include "hilfw/trajectory.h"
 
 typedef struct {
@@ -38,6 +37,9 @@ typedef struct {
 bool hilfw_ctl_init(hilfw_controller *c, const hilfw_law *law, const hilfw_diff *diff,
                     const hilfw_trajectory *trajectory, double period);
 
+/** Replace the reference (the control process does it on arming); nothing else changes. */
+void hilfw_ctl_set_trajectory(hilfw_controller *c, const hilfw_trajectory *trajectory);
+
 /** Controller.reset(): differentiator reset, outputs zeroed. */
 void hilfw_ctl_reset(hilfw_controller *c);
 
@@ -49,24 +51,5 @@ hilfw_real hilfw_ctl_step(hilfw_controller *c, hilfw_real t, hilfw_real y_meas,
 hilfw_real hilfw_ctl_step_with_estimates(hilfw_controller *c, hilfw_real t, hilfw_real y_meas,
                                          hilfw_real v_est, hilfw_real a_est, hilfw_real p1_meas,
                                          hilfw_real p2_meas);
-
-/** Inputs of one control cycle, as the control process has them. */
-typedef struct {
-    int64_t now_ns;          /* the cycle's wake time */
-    int64_t cycle;
-    int64_t encoder_rx_ns;   /* wake time of the cycle that first saw the newest valid frame */
-    int64_t pressure_rx_ns;
-    double t;                /* s, time on the reference */
-    double y_meas;           /* m */
-    double p1_meas, p2_meas; /* Pa */
-    bool late;               /* this cycle woke after its deadline */
-} hilfw_cycle_input;
-
-/**
- * One full control cycle: supervisor check, the control step (run every cycle so the
- * differentiator keeps tracking while disarmed), the supervisor's output guard, the deadline
- * count. Returns the voltage to send (V): 0 unless RUN.
- */
-hilfw_real hilfw_cycle(hilfw_controller *c, hilfw_supervisor *s, const hilfw_cycle_input *in);
 
 #endif /* HILFW_CONTROLLER_H */

@@ -15,6 +15,7 @@
 #include "hilfw/backstepping.h"
 #include "hilfw/controller.h"
 #include "hilfw/differentiators.h"
+#include "hilfw/node.h"
 #include "hilfw/supervisor.h"
 #include "hilfw/trajectory.h"
 
@@ -68,11 +69,20 @@ void hilfw_sup_init_d(hilfw_supervisor *s, const double cfg[HILFW_SUP_N_CONFIG])
 /* state fault detail active consecutive_misses n_events */
 void hilfw_sup_status(const hilfw_supervisor *s, int64_t out[6]);
 
-/* Full cycles: times rows of 4 int64 (now_ns cycle encoder_rx_ns pressure_rx_ns), values rows
- * of 5 doubles (t y p1 p2 late). out rows of HILFW_CYCLE_N_OUT doubles:
- * u_sent state fault detail, then the HILFW_CTL_N_OUT controller outputs. */
-#define HILFW_CYCLE_N_OUT (4 + HILFW_CTL_N_OUT)
-void hilfw_cycle_run(hilfw_controller *c, hilfw_supervisor *s, const int64_t *times,
-                     const double *values, size_t n, double *out);
+/* Node: options as 7 doubles: auto_arm arm_after ramp_in_s ramp_in_threshold_m soft_limit_m
+ * bench_heartbeat_timeout_s lockstep. */
+#define HILFW_NODE_N_OPTIONS 7
+size_t hilfw_node_sizeof(void);
+void hilfw_node_init_d(hilfw_node *n, const hilfw_controller *ctl,
+                       const double sup_cfg[HILFW_SUP_N_CONFIG],
+                       const double opt[HILFW_NODE_N_OPTIONS]);
+/* n cycles. times rows of 2 int64 (wake_ns cycle); values rows of HILFW_NODE_N_IN doubles:
+ * enc_new y prs_new p1 p2 late bench_hb_state(-1: none) bench_hb_fault rearm(0/1).
+ * out rows of HILFW_NODE_N_OUT: u enable state fault detail t_ref, then the controller outputs
+ * (as hilfw_ctl_outputs). */
+#define HILFW_NODE_N_IN 9
+#define HILFW_NODE_N_OUT (6 + HILFW_CTL_N_OUT)
+void hilfw_node_run(hilfw_node *n, const int64_t *times, const double *values, size_t count,
+                    double *out);
 
 #endif /* HILFW_SIL_H */

@@ -35,6 +35,10 @@ typedef struct {
     hilfw_real final[HILFW_TRAJ_MAX_STEPS];     /* m, level after each step */
     hilfw_real start_time[HILFW_TRAJ_MAX_STEPS];/* s */
     hilfw_real rise_time;                       /* s */
+    /* Ramp-in (hil.control_process.RampIn): when ramp_in_s > 0, a smoothed step from ramp_from
+     * to ramp_to over [0, ramp_in_s), then the trajectory above delayed by ramp_in_s. */
+    hilfw_real ramp_in_s;                       /* s */
+    hilfw_real ramp_from, ramp_to;              /* m */
 } hilfw_trajectory;
 
 /** Reference and derivatives at one instant. */
@@ -53,6 +57,13 @@ bool hilfw_traj_step(hilfw_trajectory *tr, double initial, double final, double 
 /* n_levels levels, n_levels - 1 start times, increasing and >= rise_time apart. */
 bool hilfw_traj_steps(hilfw_trajectory *tr, int n_levels, const double *levels,
                       const double *times, double rise_time);
+
+/**
+ * Put a ramp-in in front of tr (RampIn(trajectory, start_position, ramp_s)): a smoothed step from
+ * start_position to the reference's position at t = 0 over ramp_s, then the reference. ramp_s <= 0
+ * removes it.
+ */
+bool hilfw_traj_set_ramp_in(hilfw_trajectory *tr, double start_position, double ramp_s);
 
 /** Reference at time t (s). */
 hilfw_ref hilfw_traj_eval(const hilfw_trajectory *tr, hilfw_real t);
