@@ -222,3 +222,21 @@ def test_differentiator_is_chosen_by_name():
     with pytest.raises(ValueError):
         Controller(backstepping.LawParams.from_bench(BENCH, 1, 1, 1), make("st", 1e-3,
                    lambdas=(6, 5)), make_trajectory("constant"))
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(y=st.floats(-0.1, 0.1, **_finite), v=st.floats(-2, 2, **_finite),
+       a=st.floats(-500, 500, **_finite), p1=st.floats(-1e5, 300e5, **_finite),
+       p2=st.floats(-1e5, 300e5, **_finite), t=st.floats(0, 100, **_finite))
+def test_law_output_is_always_finite_and_within_rated_voltage(y, v, a, p1, p2, t):
+    """Any finite measurement, even past the end stops or outside (p_T, p_P) (sensor noise, a
+    sensor fault), gives a finite command within +-10 V."""
+    ctl = Controller.from_config(CFG, BENCH, differentiator="2od")
+    u = ctl.step_with_estimates(t, y, v, a, p1, p2)
+    assert math.isfinite(u) and abs(u) <= 10.0
+    assert not ctl.fault
