@@ -74,7 +74,9 @@ def closed_loop(duration, controller_path, bench_path, seed, zero_init, out, no_
         result = run_with_progress(bench, cfg, scen_name, diff, dur, seed, tag, **overrides)
         crit = result.criteria(scen.criteria_start)
         row = {"run": tag, "scenario": scen_name, "differentiator": result.info["differentiator"],
-               "duration": dur, "ours": crit, "paper": PAPER.get((scen_name, diff), {})}
+               "duration": dur, "ours": crit, "paper": PAPER.get((scen_name, diff), {}),
+               "dynamic_gains": result.info.get("dynamic_gains"),
+               "pressure_clamps": result.info["pressure_clamps"]}
         if not no_plot:
             row["png"] = str(plot_run(result, out_dir / f"{tag}.png", f"{scen.description}: {tag}"))
         rows.append(row)
