@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil.config import ConfigError, Field, _line_of, load_toml, validate
+from hil.config import ConfigError, Field, line_of, load_toml, validate
 from hil.paths import CONFIGS
 
 __all__ = ["BenchParams", "SensorParams", "SCHEMA", "DEFAULT_PATH", "load_bench_params",
@@ -199,7 +199,7 @@ class BenchParams:
         """
 
         def err(key: str, message: str) -> ConfigError:
-            return ConfigError(self.source, key, message, _line_of(text, key))
+            return ConfigError(self.source, key, message, line_of(text, key))
 
         if self.rod_diameter >= self.piston_diameter:
             raise err("cylinder.rod_diameter", f"{self.rod_diameter!r} m must be smaller than "

@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping
 
 from hil.errors import UserInputError
 
-__all__ = ["ConfigError", "Field", "REQUIRED", "load_toml", "validate", "schema_defaults"]
+__all__ = ["ConfigError", "Field", "REQUIRED", "line_of", "load_toml", "validate", "schema_defaults"]
 
 
 class _Required:
@@ -97,7 +97,7 @@ class Field:
 Schema = Mapping[str, "Field | Schema"]
 
 
-def _line_of(text: str | None, dotted: str) -> int | None:
+def line_of(text: str | None, dotted: str) -> int | None:
     """Best-effort line number of a dotted key in TOML text (the leaf name after its table)."""
     if not text:
         return None
@@ -165,7 +165,7 @@ def validate(data: Mapping[str, Any], schema: Schema, source: str = "<config>",
     """
 
     def err(dotted: str, message: str) -> ConfigError:
-        return ConfigError(source, dotted, message, _line_of(text, dotted))
+        return ConfigError(source, dotted, message, line_of(text, dotted))
 
     if not isinstance(data, Mapping):
         raise err(_prefix.rstrip("."), f"expected a table, got {type(data).__name__}")

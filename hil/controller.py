@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from hil import backstepping
-from hil.config import ConfigError, Field, _line_of, validate
+from hil.config import ConfigError, Field, line_of, validate
 from hil.paths import CONFIGS
 from hil.trajectory import Trajectory, trajectory_from_config
 
@@ -179,7 +179,7 @@ def controller_config_from_mapping(data: Mapping[str, Any], source: str = "<mapp
     data = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in data.items()}
     scen_raw = data.get("scenarios", {})
     if not isinstance(scen_raw, Mapping):
-        raise ConfigError(source, "scenarios", "expected a table", _line_of(text, "scenarios"))
+        raise ConfigError(source, "scenarios", "expected a table", line_of(text, "scenarios"))
     scen_raw = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in scen_raw.items()}
     trajectories = {}
     for name, table in scen_raw.items():
@@ -189,7 +189,7 @@ def controller_config_from_mapping(data: Mapping[str, Any], source: str = "<mapp
     cfg = validate(data, SCHEMA, source, text)
     law = LawSettings(**cfg["law"])
     name = cfg["differentiator"]["name"]
-    _check_differentiator_name(name, source, _line_of(text, "differentiator.name"))
+    _check_differentiator_name(name, source, line_of(text, "differentiator.name"))
     tables = {k: v for k, v in cfg["differentiator"].items() if k != "name"}
     expected_len = {"2od": ("lambdas", 3), "st": ("lambdas", 2), "n2od": ("lambda_init", 3),
                     "n1od": ("lambda_init", 2)}
@@ -197,7 +197,7 @@ def controller_config_from_mapping(data: Mapping[str, Any], source: str = "<mapp
         if len(tables[dname][key]) != n:
             dotted = f"differentiator.{dname}.{key}"
             raise ConfigError(source, dotted, f"expected {n} values, got {tables[dname][key]!r}",
-                              _line_of(text, dotted))
+                              line_of(text, dotted))
     scenarios = {}
     for sname in SCENARIO_NAMES:
         if sname not in trajectories:
@@ -211,7 +211,7 @@ def controller_config_from_mapping(data: Mapping[str, Any], source: str = "<mapp
         if s["criteria_start"] >= s["duration"]:
             dotted = f"scenarios.{sname}.criteria_start"
             raise ConfigError(source, dotted, "must be before the scenario's duration",
-                              _line_of(text, dotted))
+                              line_of(text, dotted))
         scenarios[sname] = Scenario(sname, s["description"], s["duration"], s["criteria_start"],
                                     traj)
     return ControllerConfig(law, name, tables, cfg["scenario"], scenarios, source)
