@@ -19,6 +19,7 @@ ALGORITHMS = {
     "st_implicit": {"lambdas": (10.0, 8.0), "discretization": "implicit"},
     "levant3": {"order": 3, "C": 10.0},
     "2od": {"lambdas": (18.0, 15.0, 8.0)},
+    "2od_implicit": {"lambdas": (18.0, 15.0, 8.0), "discretization": "implicit"},
     "n1od": {"k0": 8.0},
     "n2od": {"k0": 25.0, "k1": 35.0},
     "n2od_with_policy": {"k0": 25.0, "k1": 35.0, "reset_period": 10.0, "lambda_max": 1e3},
@@ -47,7 +48,8 @@ class FiniteDifference:
 
 
 def _registry_name(key: str) -> str:
-    return {"st_implicit": "st", "levant3": "levant", "n2od_with_policy": "n2od"}.get(key, key)
+    return {"st_implicit": "st", "levant3": "levant", "n2od_with_policy": "n2od",
+            "2od_implicit": "2od"}.get(key, key)
 
 
 def _step_us(diff, samples: list[float], repeats: int) -> float:

@@ -141,3 +141,31 @@ def test_implicit_super_twisting_does_not_chatter_on_a_constant():
     assert np.ptp(i_tail[-500:]) < 1e-9  # no numerical chattering
     assert np.ptp(e_tail[-500:]) > 1e-3  # the explicit one chatters around 0.5
     assert i_tail[-1] == pytest.approx(0.5, abs=1e-9)
+
+
+@pytest.mark.parametrize("order,factor", [(2, 3.0), (3, 10.0)])
+def test_implicit_levant_top_derivative_is_more_accurate_than_explicit_at_1ms(order, factor):
+    C = (1.0 if order == 2 else 10.0) * W ** (order + 1)
+    explicit = max_errors("levant", 1e-3, order=order, C=C)
+    implicit = max_errors("levant", 1e-3, order=order, C=C, discretization="implicit")
+    assert implicit[-1] < explicit[-1] / factor  # measured: 3.6 (n = 2) and 17 (n = 3) times
+    for i in range(order - 1):  # lower derivatives: the same O(dt) half step for both
+        assert implicit[i] == pytest.approx(explicit[i], rel=0.1)
+
+
+def test_implicit_2od_is_exact_without_chattering_on_a_parabola():
+    a = 0.8  # f = a t^2 / 2, whose second derivative is a and third is 0
+    dt = 1e-3
+    implicit = make("2od", dt, lambdas=(6.0, 5.0, 4.0), discretization="implicit")
+    explicit = make("2od", dt, lambdas=(6.0, 5.0, 4.0))
+    i_tail, e_tail = [], []
+    for k in range(6000):
+        f = 0.5 * a * (k * dt) ** 2
+        i_tail.append(implicit.step(f))
+        e_tail.append(explicit.step(f))
+    i_tail, e_tail = np.array(i_tail[-1000:]), np.array(e_tail[-1000:])
+    t = np.arange(5000, 6000) * dt
+    assert np.max(np.abs(i_tail[:, 2] - a)) < 1e-6
+    # z1 is the backward difference: exactly f' half a step back, as for implicit ST
+    assert np.max(np.abs(i_tail[:, 1] - a * (t - dt / 2))) < 1e-9
+    assert np.ptp(e_tail[:, 2]) > 1e-3  # the explicit one chatters

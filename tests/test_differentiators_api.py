@@ -162,6 +162,40 @@ def test_implicit_step_solves_the_implicit_euler_equations():
         assert new0 == pytest.approx(rhs, abs=1e-12)
 
 
+@pytest.mark.parametrize("order", [2, 3, 4, 5])
+def test_implicit_levant_solves_the_implicit_euler_equations(order):
+    rng = np.random.default_rng(order)
+    dt = 1e-2  # large steps and a jumpy signal: sliding variables far from rounding level
+    lambdas = tuple(rng.uniform(1.0, 10.0, order + 1))
+    d = make("levant", dt, order=order, lambdas=lambdas, discretization="implicit")
+    assert d.lead == 0.0
+    d.step(0.0)
+    for k in range(600):
+        old = list(d.z)
+        if k % 3:
+            f = float(rng.uniform(-1.0, 1.0))
+        else:  # the sample the state predicts (rho = 0): inside the band, every s_i = 0
+            f = sum(dt ** i * z for i, z in enumerate(old))
+        d.step(f)
+        new = d.z
+        if k % 3 == 0:
+            assert new[0] == pytest.approx(f, abs=1e-15)
+            for i in range(order):  # s_i = 0, so v_i = z_{i+1}(new)
+                assert new[i] == pytest.approx(old[i] + dt * new[i + 1], abs=1e-12)
+            sgn = (old[order] - new[order]) / (dt * lambdas[order])
+            assert -1.0 <= sgn <= 1.0
+            continue
+        s = new[0] - f
+        assert abs(s) > 1e-6  # far from the band: the check below is well conditioned
+        for i in range(order):  # z_i(new) = z_i + dt v_i(new), level by level
+            v = -lambdas[i] * math.copysign(abs(s) ** ((order - i) / (order - i + 1)), s) \
+                + new[i + 1]
+            assert new[i] == pytest.approx(old[i] + dt * v, abs=1e-12)
+            s = new[i + 1] - v
+        sgn = (old[order] - new[order]) / (dt * lambdas[order])
+        assert sgn == pytest.approx(math.copysign(1.0, s), abs=1e-12)
+
+
 def test_cascade_feeds_the_previous_first_derivative_estimate():
     c = make("st-cascade", 1e-3, lambdas=(3.0, 4.0), lambdas2=(5.0, 6.0))
     assert isinstance(c, Cascade)
@@ -256,8 +290,7 @@ def test_lambda_max_caps_the_dynamic_gains():
     ("n2od", {"k0": 1.0, "k1": 1.0, "lambda_init": (0, -1, 0)}, r"lambda_init\[1\]"),
     ("n2od", {"k0": 1.0, "k1": 1.0, "reset_period": 0.0}, "reset_period must be finite and > 0"),
     ("n1od", {"k0": 1.0, "lambdas": (1, 2)}, "unknown keyword.*lambdas.*accepted: k0"),
-    ("2od", {"C": 1.0, "discretization": "implicit"}, "unknown keyword"),
-    ("levant", {"order": 2, "C": 1.0, "discretization": "implicit"}, "only for order 1"),
+    ("n2od", {"k0": 1.0, "k1": 1.0, "discretization": "implicit"}, "unknown keyword"),
     ("st", {"C": 1.0, "discretization": "magic"}, "discretization must be one of"),
     ("st", {"C": 1.0, "output": "both"}, "output must be one of state, rate"),
 ])

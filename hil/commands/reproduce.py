@@ -118,7 +118,7 @@ def command() -> None:
 def table1_command(dt: float, duration: float, transient: float, out: str | None,
                    as_json: bool) -> None:
     """Table I: max errors and phase shifts of the 1st and 2nd derivative estimates of
-    h(t) = cos(0.6 pi t), for ST, N1OD, 2OD, N2OD (plus implicit ST and the other outputs),
+    h(t) = cos(0.6 pi t), for ST, N1OD, 2OD, N2OD (plus implicit ST and 2OD, other outputs),
     ours beside the paper's. ST and N1OD estimate h'' with two blocks in cascade."""
     from hil.differentiators import paper
 
@@ -130,7 +130,8 @@ def table1_command(dt: float, duration: float, transient: float, out: str | None
     json_path = _write(folder, "table1", result)
     png = folder / "table1.png"
     _plot_estimates(png, f"Table I: h(t) = cos(0.6 pi t), dt = {dt:g} s",
-                    result["series"], ["ST", "N1OD", "2OD", "N2OD", "ST implicit"], transient)
+                    result["series"], ["ST", "N1OD", "2OD", "N2OD", "ST implicit", "2OD implicit"],
+                    transient)
     if as_json:
         click.echo(json.dumps(_strip_series(result), indent=2))
         return

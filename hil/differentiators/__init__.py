@@ -18,10 +18,10 @@ Names and their gain keywords (all gains >= 0, dt in s):
 ``st``          super-twisting (eq. 4): ``lambdas=(l0, l1)`` or ``C`` (bound on |f''|);
                 ``discretization="explicit"`` (default) or ``"implicit"``; ``output``
 ``levant``      Levant's recursive form (eq. 2): ``order`` 1..5 (default 2), ``lambdas`` (order+1
-                values, lambda_0 first) or ``C`` (bound on |f^(order+1)|); ``discretization``
-                ``"implicit"`` only for order 1
-``2od``         Levant with order 2 (eq. 5): ``lambdas=(l0, l1, l2)`` or ``C`` (bound on |f'''|);
+                values, lambda_0 first) or ``C`` (bound on |f^(order+1)|); ``discretization``;
                 ``output``
+``2od``         Levant with order 2 (eq. 5): ``lambdas=(l0, l1, l2)`` or ``C`` (bound on |f'''|);
+                ``discretization``; ``output``
 ``n1od``        dynamic gains, 1st order (eq. 6-9): ``k0``; ``lambda_init=(l0, l1)``,
                 ``reset_period`` (s), ``lambda_max``, ``output``
 ``n2od``        dynamic gains, 2nd order (eq. 29-31): ``k0``, ``k1``; ``lambda_init=(l0, l1, l2)``,
@@ -57,7 +57,8 @@ from hil.differentiators.base import (Differentiator, DifferentiatorError, NonFi
 from hil.differentiators.cascade import Cascade
 from hil.differentiators.dynamic import N1OD, N2OD
 from hil.differentiators.levant import (LEVANT_RECURSIVE_CONSTANTS, MAX_ORDER,
-                                        ImplicitSuperTwisting, Levant, SecondOrder,
+                                        ImplicitLevant, ImplicitSuperTwisting, Levant,
+                                        SecondOrder,
                                         SuperTwisting, check_order, levant_gains)
 
 __all__ = ["Differentiator", "DifferentiatorError", "NonFiniteSampleError", "REGISTRY",
@@ -66,28 +67,27 @@ __all__ = ["Differentiator", "DifferentiatorError", "NonFiniteSampleError", "REG
 DISCRETIZATIONS = ("explicit", "implicit")
 
 
-def _discretization(value: str, name: str, implicit_ok: bool) -> bool:
-    """True for implicit; raise for anything that is not a known, supported discretization."""
+def _discretization(value: str, name: str) -> bool:
+    """True for implicit; raise for anything that is not a known discretization."""
     if value not in DISCRETIZATIONS:
         raise DifferentiatorError(
             f"{name}: discretization must be one of {', '.join(DISCRETIZATIONS)}, got {value!r}")
-    if value == "implicit" and not implicit_ok:
-        raise DifferentiatorError(f"{name}: the implicit discretization exists only for order 1 "
-                                  "(st, levant with order=1, st-cascade)")
     return value == "implicit"
 
 
 def _make_st(dt, lambdas=None, C=None, discretization="explicit", output="state"):
-    cls = ImplicitSuperTwisting if _discretization(discretization, "st", True) else SuperTwisting
+    cls = ImplicitSuperTwisting if _discretization(discretization, "st") else SuperTwisting
     return cls(dt, lambdas=lambdas, C=C, output=output)
 
 
 def _make_levant(dt, order=2, lambdas=None, C=None, discretization="explicit", output="state"):
     order = check_order(order)
-    implicit = _discretization(discretization, "levant", order == 1)
+    implicit = _discretization(discretization, "levant")
     if order == 1:
         cls = ImplicitSuperTwisting if implicit else SuperTwisting
         d = cls(dt, lambdas=lambdas, C=C, output=output)
+    elif implicit:
+        d = ImplicitLevant(dt, order=order, lambdas=lambdas, C=C, output=output)
     elif order == 2:
         d = SecondOrder(dt, lambdas=lambdas, C=C, output=output)
     else:
@@ -96,7 +96,11 @@ def _make_levant(dt, order=2, lambdas=None, C=None, discretization="explicit", o
     return d
 
 
-def _make_2od(dt, lambdas=None, C=None, output="state"):
+def _make_2od(dt, lambdas=None, C=None, discretization="explicit", output="state"):
+    if _discretization(discretization, "2od"):
+        d = ImplicitLevant(dt, order=2, lambdas=lambdas, C=C, output=output)
+        d.name = "2od"
+        return d
     return SecondOrder(dt, lambdas=lambdas, C=C, output=output)
 
 

@@ -32,12 +32,14 @@ outputs": v_{i-1} is the change of z_{i-1} over the step divided by dt, so it be
 of the step (t_k + dt/2). The two agree in the ideal sliding mode; in discrete time the rates are
 more accurate on smooth signals and noisier on noisy ones.
 
-Implicit Euler (``discretization="implicit"``, order 1 only), after Mojallizadeh, Brogliato and
+Implicit Euler for order 1 (``discretization="implicit"``), after Mojallizadeh, Brogliato and
 Acary (2020): with rho = z_0 + dt z_1 - f(t_k) and band = dt^2 lambda_1, the next sliding variable
 sigma = z_0(t_k) - f(t_k) solves sigma + (dt lambda_0 |sigma|^(1/2) + dt^2 lambda_1) sign(sigma) = rho
 in closed form: sigma = 0 inside the band (|rho| <= band, where sign takes the value rho / band),
 otherwise |sigma|^(1/2) is the positive root of x^2 + dt lambda_0 x - (|rho| - band) = 0.
 Then z_1 -= dt lambda_1 sign, z_0 = f + sigma, and the estimates belong to t_k (``lead == 0``).
+Implicit Euler for any order: :class:`ImplicitLevant`, which reduces the implicit equations of
+the recursive form to one polynomial root (see its docstring).
 """
 from __future__ import annotations
 
@@ -227,7 +229,7 @@ class ImplicitSuperTwisting(SuperTwisting):
         band = dt * dt * l1
         if abs(rho) <= band:
             sigma = 0.0
-            sgn = rho / band
+            sgn = rho / band if band > 0.0 else 0.0
         else:
             b = dt * l0
             x = 0.5 * (-b + _sqrt(b * b + 4.0 * (abs(rho) - band)))
@@ -289,4 +291,102 @@ class SecondOrder(Levant):
         self.z1 = z1
         self.z2 = z2
         self._out = out = (z0, v0, v1) if self._rates else (z0, z1, z2)
+        return out
+
+
+class ImplicitLevant(Levant):
+    """Levant's recursive differentiator of any order with the implicit Euler step (lead 0).
+
+    The implicit Euler equations of the recursive form reduce to one scalar equation. With
+    u = s_0(t_k) = z_0(t_k) - f(t_k), every later sliding variable is a function of u alone:
+    s_{i+1} = lambda_i |s_i|^((n-i)/(n-i+1)) sign(s_i), so |s_i| = c_i |u|^((n+1-i)/(n+1)), and
+    the equations collapse to
+
+        u + sum_{i=1..n} dt^i s_i(u) + dt^(n+1) lambda_n Sign(u) = rho,
+        rho = z_0 + dt z_1 + ... + dt^n z_n - f            (old z, new f)
+
+    with Sign set-valued at 0. Inside the band |rho| <= dt^(n+1) lambda_n, u = 0 and
+    Sign = rho / band. Outside, x = |u|^(1/(n+1)) is the only positive root of the polynomial
+    x^(n+1) + sum_i dt^i c_i x^(n+1-i) = |rho| - band (positive coefficients), found by Newton's
+    method from an upper bound (the polynomial is convex and increasing for x > 0, so the
+    iteration decreases monotonically to the root). Then, from the top level down:
+    z_n(new) = z_n - dt lambda_n Sign, v_i = z_{i+1}(new) - s_{i+1}, z_i(new) = z_i + dt v_i
+    (so z_0(new) = f + u up to rounding). For n = 1 this is :class:`ImplicitSuperTwisting`.
+    ``output="rate"`` returns the v_i, the backward differences of the states (at t_k - dt/2).
+    """
+
+    name = "levant"
+
+    def __init__(self, dt: float, order: int = 2, lambdas: Sequence[float] | None = None,
+                 C: float | None = None, output: str = "state"):
+        super().__init__(dt, order=order, lambdas=lambdas, C=C, output=output)
+        n = self.order
+        c = [0.0] * (n + 1)  # |s_i| = c_i x^(n+1-i), x = |u|^(1/(n+1)); c_0 = 1
+        c[0] = 1.0
+        for i in range(n):
+            c[i + 1] = self.lambdas[i] * c[i] ** ((n - i) / (n - i + 1))
+        self._c = c
+        # coefficient of x^(n+1-i) in the polynomial: dt^i c_i
+        self._poly = [self.dt ** i * c[i] for i in range(n + 1)]
+        self._band = self.dt ** (n + 1) * self.lambdas[n]
+
+    @property
+    def lead(self) -> float:
+        return 0.0
+
+    def _root(self, rhs: float) -> float:
+        """The positive x with sum_i poly[i] x^(n+1-i) = rhs (> 0)."""
+        n1 = self.order + 1
+        poly = self._poly
+        x = rhs ** (1.0 / n1)  # upper bound: the x^(n+1) term alone
+        if poly[-1] > 0.0:
+            x = min(x, rhs / poly[-1])  # upper bound: the linear term alone
+        for _ in range(100):
+            value, slope = -rhs, 0.0
+            for i, a in enumerate(poly):
+                p = n1 - i
+                value += a * x ** p
+                slope += a * p * x ** (p - 1)
+            step = value / slope
+            x -= step
+            if x <= 0.0:  # cannot happen in exact arithmetic (monotone from above); guard anyway
+                x = 0.0
+                break
+            if abs(step) <= 1e-15 * x:
+                break
+        return x
+
+    def step(self, f: float) -> tuple[float, ...]:
+        if f - f != 0.0:
+            raise sample_error(f)
+        z = self.z
+        if self._fresh:
+            z[0] = f
+            self._fresh = False
+        n = self.order
+        dt = self.dt
+        rho = -f
+        h = 1.0
+        for zi in z:
+            rho += h * zi
+            h *= dt
+        band = self._band
+        if abs(rho) <= band:
+            x = 0.0
+            sgn = rho / band if band > 0.0 else 0.0
+        else:
+            x = self._root(abs(rho) - band)
+            sgn = _copysign(1.0, rho)
+        # Back-substitution from the top level: each z_i(new) = z_i + dt v_i is well conditioned
+        # (differencing the new states level by level would amplify rounding by 1/dt per level).
+        c = self._c
+        new = [0.0] * (n + 1)
+        rates = [0.0] * n
+        new[n] = z[n] - dt * self.lambdas[n] * sgn
+        for i in range(n - 1, -1, -1):
+            # v_i = -lambda_i |s_i|^p sign(s_i) + z_{i+1}(new) = z_{i+1}(new) - s_{i+1}
+            rates[i] = v = new[i + 1] - sgn * c[i + 1] * x ** (n - i)
+            new[i] = z[i] + dt * v
+        self.z = new
+        self._out = out = (new[0], *rates) if self._rates else tuple(new)
         return out

@@ -70,6 +70,7 @@ def _table1_algorithms(omega: float) -> list[tuple[str, str, dict]]:
         ("2OD", "2od", {"C": c3}),
         ("N2OD", "n2od", {"k0": 500.0, "k1": 800.0}),
         ("ST implicit", "st-cascade", {"C": c2, "C2": c3, "discretization": "implicit"}),
+        ("2OD implicit", "2od", {"C": c3, "discretization": "implicit"}),
         ("2OD rate output", "2od", {"C": c3, "output": "rate"}),
         ("N2OD state output", "n2od", {"k0": 500.0, "k1": 800.0, "output": "state"}),
     ]
