@@ -108,6 +108,7 @@ def _one(log, specs, opts, jitter_log, use_jitter, plots, build_report):
     stages = ["read", "parse", "analyse"] + (["plots"] if plots else [])
     from tqdm import tqdm
 
+    tqdm.monitor_interval = 0  # no monitor thread: the bar lives only while one file is read
     bar = tqdm(total=len(stages), desc=log.name, unit="stage", file=sys.stderr,
                disable=None if size > _BIG_FILE else True, leave=False)
     done = set()

@@ -63,6 +63,7 @@ def build_report(path: str | Path, specs: dict | None, opts: ReportOptions | Non
                    "burst_fraction": opts.burst_fraction, "window_s": opts.window,
                    "stimulus_id": f"0x{opts.stimulus_id:03X}",
                    "response_id": f"0x{opts.response_id:03X}"},
+               "lockstep": _lockstep(log) if len(log) else False,
                "issues": issues, "buses": [b.summary for b in buses], "controller": None}
     if use_jitter_log:
         period = 0.001
@@ -123,6 +124,10 @@ def render_text(report: FileReport) -> str:
             lines.append(f"  ... ({sum(counts.values()) - 10} more, all in --json)")
     if not s["dbc"]:
         lines.append("No DBC: periods are detected from the data; no E2E checks.")
+    if s.get("lockstep"):
+        lines.append("Lockstep run (ControllerHeartbeat flag): the bench advances one period per "
+                     "command, so wire intervals show how fast the simulation ran, not the 1 ms "
+                     "schedule; counts, counters, CRCs and the pairing are still exact.")
     for bus in s["buses"]:
         lines += _render_bus(bus, unit)
     c = s["controller"]
