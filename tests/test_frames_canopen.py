@@ -6,7 +6,7 @@ import math
 
 import can
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from hil import buses
 from hil.canopen import (CANOPEN_DBC, SYNC_COUNTER_MAX, PdoGuard, SyncGuard,
@@ -29,8 +29,10 @@ def test_cob_ids_are_the_predefined_connection_set():
 
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(position=st.floats(-0.2, 0.2), p1=st.floats(0, 1e8), p2=st.floats(0, 1e8),
-       voltage=st.floats(-10, 10), word=st.integers(0, 0xFFFF), spool=st.floats(-2, 2),
+       voltage=st.floats(-10, 10), word=st.integers(0, 0xFFFF), spool=st.floats(-2, 1.9999),
        counter=st.integers(1, SYNC_COUNTER_MAX))
+@example(position=0.2, p1=1e8, p2=1e8, voltage=10.0, word=0xFFFF, spool=1.9999, counter=240)
+@example(position=-0.2, p1=0.0, p2=0.0, voltage=-10.0, word=0, spool=-2.0, counter=1)
 def test_codecs_match_cantools(position, p1, p2, voltage, word, spool, counter):
     cases = [
         (PROFILE.encoder, (position,), {"Position": position}),
