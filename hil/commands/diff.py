@@ -136,7 +136,7 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
 @click.option("--output", "output_kind", type=click.Choice(["state", "rate"]), default=None,
               help="estimates returned: states z_i or rates v_i (default per algorithm)")
 @click.option("--discretization", type=click.Choice(["explicit", "implicit"]), default=None,
-              help="st/levant order 1: explicit (default) or implicit Euler")
+              help="st, levant, 2od: explicit (default) or implicit Euler")
 @click.option("-o", "--out", "out_csv", type=click.Path(dir_okay=False, path_type=Path),
               required=True, help="output CSV")
 @click.option("--json", "as_json", is_flag=True, help="print a JSON summary")

@@ -203,7 +203,8 @@ def noise_command(dt: float, duration: float, transient: float, std: float, seed
     click.echo(f"Wrote {json_path} and {png}")
 
 
-@command.command("frequency")
+@command.command("frequency",
+                 short_help="Fig. 2 multi-frequency test and Fig. 1 detuned 2OD, with N2OD.")
 @click.option("--dt", type=float, default=1e-4, show_default=True, help="sampling period (s)")
 @click.option("--settle", type=float, default=1.0, show_default=True,
               help="time excluded after the start and after each frequency switch (s)")
