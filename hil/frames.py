@@ -147,6 +147,10 @@ class MessageCodec:
     Built by :func:`load_codecs`; do not construct directly. Attributes ``name``, ``frame_id``,
     ``signals`` (payload :class:`SignalSpec` in pack/unpack order), ``periodic`` (cycle time > 0
     in the DBC) and ``cycle_time_s`` describe the message.
+
+    ``pack_into(buf, *payload, counter)`` and ``unpack(data) -> (*payload, counter)`` are bound
+    per instance to a function written for the message's shape (the module docstring lists each
+    message's arguments); payload values are physical (SI) for scaled signals, ints otherwise.
     """
 
     def __init__(self, name: str, frame_id: int, signals: tuple[SignalSpec, ...],
@@ -188,13 +192,6 @@ class MessageCodec:
         crc = table2[((crc ^ buf[2]) << 8) | buf[3]]
         crc = table2[((crc ^ buf[4]) << 8) | buf[5]]
         buf[CRC_BYTE] = CRC_TABLE[crc ^ buf[6]] ^ CRC_XOR_OUT
-
-    def to_raw(self, index: int, value: float) -> int:
-        """Raw integer of scaled payload signal ``index`` for physical ``value`` (saturated)."""
-        sc = self._scalings[index]
-        if sc is None:
-            return int(value)
-        return _to_raw(sc, value)
 
     def pack(self, *values) -> bytearray:
         """Like ``pack_into`` into a new 8-byte bytearray (allocates: not for the 1 ms path)."""
