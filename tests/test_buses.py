@@ -397,3 +397,18 @@ def test_vcan_up_explains_why_not_where_the_kernel_has_no_can():
     assert "vcan0 cannot be created here" in result.output
     assert "errno 97" in result.output or "not root" in result.output or "root" in result.output
     assert "Falling back to python-can's" in result.output
+
+
+def test_reexec_refuses_to_nest(monkeypatch):
+    monkeypatch.setenv(buses.NETNS_ENV, "1")
+    with pytest.raises(buses.BusUnavailableError, match="refusing to nest"):
+        buses.reexec_in_netns(["true"])
+
+
+def test_netns_command_sets_up_loopback_multicast_only():
+    cmd = buses.netns_command(["prog", "--flag"])
+    assert cmd[:3] == ["unshare", "--net", "--"] and cmd[-2:] == ["prog", "--flag"]
+    script = cmd[5]
+    for step in buses.NETNS_SETUP:
+        assert step in script
+    assert "224.0.0.0/4 dev lo" in script and f"export {buses.NETNS_ENV}=1" in script
