@@ -678,3 +678,103 @@ class FirmwareNode:
         out = np.empty((ti.shape[0], len(NODE_OUTPUTS)))
         self.lib.hilfw_node_run(self._state, tp, vp, ti.shape[0], out.ctypes.data_as(_c_double_p))
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The Linux program's settings file
+# ---------------------------------------------------------------------------------------------
+
+def controller_binary() -> Path:
+    """Path of the SocketCAN controller program (``make -C firmware_ref linux`` builds it)."""
+    return FIRMWARE / "build" / "hilfw-controller"
+
+
+def params_text(controller, watchdog=None, options=None) -> str:
+    """The settings file of ``hilfw-controller`` for a Python controller (see docs/firmware.md).
+
+    Args:
+        controller: a :class:`hil.controller.Controller` (or :class:`FirmwareController`): its
+            law, differentiator (n2od, 2od or levant of order >= 2) and reference.
+        watchdog: :class:`hil.rt.states.WatchdogConfig` (None: defaults).
+        options: :class:`hil.control_process.ControlOptions` (None: defaults).
+
+    Raises:
+        UserInputError: a differentiator or reference the program cannot read.
+    """
+    from hil import trajectory as T
+    from hil.control_process import ControlOptions
+    from hil.differentiators.dynamic import N2OD
+    from hil.differentiators.levant import Levant, SecondOrder, SuperTwisting
+    from hil.rt.states import WatchdogConfig
+
+    def num(x) -> str:
+        return repr(float(x))
+
+    def nums(xs) -> str:
+        return " ".join(num(x) for x in xs)
+
+    lines = ["# hilfw-controller settings, written by hil.firmware.params_text", "",
+             f"period = {num(controller.period)}", ""]
+    law = controller.law
+    lines += [f"law.{name} = {num(getattr(law, name))}" for name in LAW_FIELDS] + [""]
+    diff = controller.differentiator
+    if isinstance(diff, FirmwareDifferentiator):
+        raise UserInputError("params_text needs the Python controller (hil.controller.Controller)")
+    if isinstance(diff, N2OD):
+        lines += ["diff.kind = n2od", f"diff.k0 = {num(diff.k0)}", f"diff.k1 = {num(diff.k1)}",
+                  f"diff.lambda_init = {nums(diff.lambda_init)}",
+                  f"diff.reset_period = {num(diff.reset_period or 0.0)}"]
+        if diff.lambda_max is not None:
+            lines.append(f"diff.lambda_max = {nums(diff.lambda_max)}")
+    elif isinstance(diff, SecondOrder):
+        lines += ["diff.kind = 2od", f"diff.lambdas = {nums(diff.lambdas)}"]
+    elif isinstance(diff, Levant) and not isinstance(diff, SuperTwisting) and diff.order >= 2:
+        lines += ["diff.kind = levant", f"diff.order = {diff.order}",
+                  f"diff.lambdas = {nums(diff.lambdas)}"]
+    else:
+        raise UserInputError(f"hilfw-controller supports the differentiators n2od, 2od and levant "
+                             f"(order >= 2), not {diff.name!r}")
+    if getattr(diff, "output", None):
+        lines.append(f"diff.output = {diff.output}")
+    lines.append("")
+    tr = controller.trajectory
+    if isinstance(tr, T.Sine):
+        lines += ["traj.kind = sine", f"traj.amplitude = {num(tr.amplitude)}",
+                  f"traj.frequency = {num(tr.frequency)}", f"traj.ramp_time = {num(tr.ramp_time)}",
+                  f"traj.offset = {num(tr.offset)}", f"traj.phase = {num(tr.phase)}"]
+    elif isinstance(tr, T.MultiSine):
+        lines += ["traj.kind = multisine", f"traj.amplitudes = {nums(tr.amplitudes)}",
+                  f"traj.frequencies = {nums(tr.frequencies)}", f"traj.phases = {nums(tr.phases)}",
+                  f"traj.ramp_time = {num(tr.ramp_time)}", f"traj.offset = {num(tr.offset)}"]
+    elif isinstance(tr, T.Steps):
+        lines += ["traj.kind = steps", f"traj.levels = {nums(tr.levels)}",
+                  f"traj.times = {nums(tr.times)}", f"traj.rise_time = {num(tr.rise_time)}"]
+    elif isinstance(tr, T.Step):
+        lines += ["traj.kind = step", f"traj.initial = {num(tr.initial)}",
+                  f"traj.final = {num(tr.final)}", f"traj.start_time = {num(tr.start_time)}",
+                  f"traj.rise_time = {num(tr.rise_time)}"]
+    elif isinstance(tr, T.Constant):
+        lines += ["traj.kind = constant", f"traj.position = {num(tr.position)}"]
+    else:
+        raise UserInputError(f"hilfw-controller cannot read the reference {tr!r}")
+    lines.append("")
+    w = watchdog or WatchdogConfig()
+    for key in ("encoder_timeout_s", "pressure_timeout_s", "position_min_m", "position_max_m",
+                "pressure_min_pa", "pressure_max_pa", "auto_rearm_s"):
+        lines.append(f"watchdog.{key} = {num(getattr(w, key))}")
+    lines.append(f"watchdog.max_consecutive_misses = {int(w.max_consecutive_misses)}")
+    lines.append(f"watchdog.recovery = {w.recovery}")
+    lines.append("")
+    o = options or ControlOptions()
+    lines += [f"node.arm_after = {int(o.arm_after)}", f"node.ramp_in_s = {num(o.ramp_in_s)}",
+              f"node.ramp_in_threshold_m = {num(o.ramp_in_threshold_m)}",
+              f"node.soft_limit_m = {num(o.soft_limit_m or 0.0)}",
+              f"node.bench_heartbeat_timeout_s = {num(o.bench_heartbeat_timeout_s or 0.0)}", ""]
+    return "\n".join(lines)
+
+
+def write_params(path, controller, watchdog=None, options=None) -> Path:
+    """Write :func:`params_text` to ``path``; returns the path."""
+    path = Path(path)
+    path.write_text(params_text(controller, watchdog, options), encoding="ascii")
+    return path

@@ -35,7 +35,7 @@ static void clear(hilfw_trajectory *tr, hilfw_traj_kind kind)
     tr->kind = kind;
 }
 
-static bool finite(double x)
+static bool is_finite(double x)
 {
     return x - x == 0.0;
 }
@@ -49,8 +49,8 @@ void hilfw_traj_constant(hilfw_trajectory *tr, double position)
 bool hilfw_traj_sine(hilfw_trajectory *tr, double amplitude, double frequency, double ramp_time,
                      double offset, double phase)
 {
-    if (!finite(amplitude) || !finite(frequency) || !finite(ramp_time) || !finite(offset) ||
-        !finite(phase) || ramp_time < 0.0) {
+    if (!is_finite(amplitude) || !is_finite(frequency) || !is_finite(ramp_time) || !is_finite(offset) ||
+        !is_finite(phase) || ramp_time < 0.0) {
         return false;
     }
     clear(tr, HILFW_TRAJ_SINE);
@@ -68,13 +68,13 @@ bool hilfw_traj_multisine(hilfw_trajectory *tr, int n, const double *amplitudes,
                           double offset)
 {
     int i;
-    if (n < 1 || n > HILFW_TRAJ_MAX_TERMS || !finite(ramp_time) || ramp_time < 0.0 ||
-        !finite(offset)) {
+    if (n < 1 || n > HILFW_TRAJ_MAX_TERMS || !is_finite(ramp_time) || ramp_time < 0.0 ||
+        !is_finite(offset)) {
         return false;
     }
     for (i = 0; i < n; ++i) {
-        if (!finite(amplitudes[i]) || !finite(frequencies[i]) ||
-            (phases != NULL && !finite(phases[i]))) {
+        if (!is_finite(amplitudes[i]) || !is_finite(frequencies[i]) ||
+            (phases != NULL && !is_finite(phases[i]))) {
             return false;
         }
     }
@@ -93,8 +93,8 @@ bool hilfw_traj_multisine(hilfw_trajectory *tr, int n, const double *amplitudes,
 bool hilfw_traj_step(hilfw_trajectory *tr, double initial, double final, double start_time,
                      double rise_time)
 {
-    if (!finite(initial) || !finite(final) || !finite(start_time) || !(rise_time > 0.0) ||
-        !finite(rise_time)) {
+    if (!is_finite(initial) || !is_finite(final) || !is_finite(start_time) || !(rise_time > 0.0) ||
+        !is_finite(rise_time)) {
         return false;
     }
     clear(tr, HILFW_TRAJ_STEP);
@@ -111,16 +111,16 @@ bool hilfw_traj_steps(hilfw_trajectory *tr, int n_levels, const double *levels,
 {
     int i;
     if (n_levels < 2 || n_levels - 1 > HILFW_TRAJ_MAX_STEPS || !(rise_time > 0.0) ||
-        !finite(rise_time)) {
+        !is_finite(rise_time)) {
         return false;
     }
     for (i = 0; i < n_levels; ++i) {
-        if (!finite(levels[i])) {
+        if (!is_finite(levels[i])) {
             return false;
         }
     }
     for (i = 0; i < n_levels - 1; ++i) {
-        if (!finite(times[i]) || (i > 0 && times[i] - times[i - 1] < rise_time)) {
+        if (!is_finite(times[i]) || (i > 0 && times[i] - times[i - 1] < rise_time)) {
             return false;
         }
     }
@@ -172,7 +172,7 @@ static hilfw_ref eval_base(const hilfw_trajectory *tr, hilfw_real t);
 
 bool hilfw_traj_set_ramp_in(hilfw_trajectory *tr, double start_position, double ramp_s)
 {
-    if (!finite(start_position) || !finite(ramp_s)) {
+    if (!is_finite(start_position) || !is_finite(ramp_s)) {
         return false;
     }
     if (ramp_s <= 0.0) {

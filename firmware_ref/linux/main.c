@@ -1,0 +1,514 @@
+/*
+ * hilfw-controller - the reference firmware as a Linux program on a raw SocketCAN socket.
+ *
+ * The same controller node as `hil control` (hilfw/node.h mirrors hil/control_process.py), on
+ * a CAN_RAW socket with kernel filters for the frames it needs, woken by clock_nanosleep at
+ * absolute 1 ms deadlines (CLOCK_MONOTONIC, TIMER_ABSTIME), optionally SCHED_FIFO with locked
+ * memory. --lockstep instead paces the loop by the bench's ChamberPressures frames, like
+ * `hil control --clock lockstep`, so it interoperates frame for frame with `hil bench --clock
+ * lockstep`. --replay runs the control step offline on a CSV of inputs (no CAN needed).
+ *
+ * Usage: hilfw-controller --params FILE [-i vcan0] [--duration S] [--lockstep] [--fifo PRIO]
+ *        [--arm | --no-arm] [--replay CSV] [--quiet]      (see --help and docs/firmware.md)
+ *
+ * SIGINT/SIGTERM stop it cleanly: a last ValveCommand of 0 V with Enable = 0 and a STOPPED
+ * heartbeat are sent before it exits. Exit status: 0 ok, 2 bad arguments or settings, 1 a
+ * runtime error (socket, interface).
+ */
+#include <errno.h>
+#include <getopt.h>
+#include <net/if.h>
+#include <poll.h>
+#include <sched.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/ioctl.h>
+#include <sys/mman.h>
+#include <sys/socket.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <linux/can.h>
+#include <linux/can/raw.h>
+
+#include "hilfw/e2e.h"
+#include "hilfw/frames.h"
+#include "hilfw/node.h"
+#include "params.h"
+
+static volatile sig_atomic_t stop_requested;
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    stop_requested = 1;
+}
+
+typedef struct {
+    const char *params;
+    const char *interface;
+    const char *replay;
+    double duration_s;   /* of RUN; 0: until stopped */
+    double arm_timeout_s;
+    int fifo_priority;   /* 0: normal scheduling */
+    int lockstep;
+    int arm;             /* -1: default (auto on vcan), 0: never, 1: arm */
+    int quiet;
+} options_t;
+
+static void usage(FILE *out)
+{
+    fprintf(out,
+            "Usage: hilfw-controller --params FILE [options]\n"
+            "The C reference firmware's controller on a raw SocketCAN socket (1 ms loop).\n\n"
+            "  -p, --params FILE     settings file (write it with hil.firmware.write_params)\n"
+            "  -i, --interface NAME  CAN interface (default vcan0)\n"
+            "  -d, --duration S      stop after S seconds in RUN (default: until SIGINT)\n"
+            "      --arm-timeout S   give up if not armed after S seconds (default 10)\n"
+            "      --lockstep        paced by the bench's ChamberPressures frames (simulator)\n"
+            "      --fifo PRIO       SCHED_FIFO priority 1..99 and mlockall (needs privileges)\n"
+            "      --arm             arm once the sensor frames are plausible (default)\n"
+            "      --no-arm          stay disarmed (INIT, 0 V) and only report\n"
+            "      --replay CSV      offline: rows t,y,p1,p2 -> u per row on stdout; no CAN\n"
+            "  -q, --quiet           no summary on stderr\n"
+            "  -h, --help            this help\n");
+}
+
+static int parse_args(int argc, char **argv, options_t *o)
+{
+    static const struct option longs[] = {
+        {"params", required_argument, NULL, 'p'}, {"interface", required_argument, NULL, 'i'},
+        {"duration", required_argument, NULL, 'd'}, {"arm-timeout", required_argument, NULL, 'T'},
+        {"lockstep", no_argument, NULL, 'L'},      {"fifo", required_argument, NULL, 'F'},
+        {"arm", no_argument, NULL, 'A'},           {"no-arm", no_argument, NULL, 'N'},
+        {"replay", required_argument, NULL, 'R'},  {"quiet", no_argument, NULL, 'q'},
+        {"help", no_argument, NULL, 'h'},          {NULL, 0, NULL, 0}};
+    int ch;
+    char *end;
+    memset(o, 0, sizeof *o);
+    o->interface = "vcan0";
+    o->arm = -1;
+    o->arm_timeout_s = 10.0;
+    while ((ch = getopt_long(argc, argv, "p:i:d:qh", longs, NULL)) != -1) {
+        switch (ch) {
+        case 'p': o->params = optarg; break;
+        case 'i': o->interface = optarg; break;
+        case 'd':
+            o->duration_s = strtod(optarg, &end);
+            if (*end != '\0' || !(o->duration_s >= 0.0)) {
+                fprintf(stderr, "--duration: expected seconds >= 0, got '%s'\n", optarg);
+                return -1;
+            }
+            break;
+        case 'T':
+            o->arm_timeout_s = strtod(optarg, &end);
+            if (*end != '\0' || !(o->arm_timeout_s > 0.0)) {
+                fprintf(stderr, "--arm-timeout: expected seconds > 0, got '%s'\n", optarg);
+                return -1;
+            }
+            break;
+        case 'L': o->lockstep = 1; break;
+        case 'F':
+            o->fifo_priority = (int)strtol(optarg, &end, 10);
+            if (*end != '\0' || o->fifo_priority < 1 || o->fifo_priority > 99) {
+                fprintf(stderr, "--fifo: expected a priority 1..99, got '%s'\n", optarg);
+                return -1;
+            }
+            break;
+        case 'A': o->arm = 1; break;
+        case 'N': o->arm = 0; break;
+        case 'R': o->replay = optarg; break;
+        case 'q': o->quiet = 1; break;
+        case 'h': usage(stdout); exit(0);
+        default: usage(stderr); return -1;
+        }
+    }
+    if (optind < argc) {
+        fprintf(stderr, "unexpected argument '%s'\n", argv[optind]);
+        return -1;
+    }
+    if (o->params == NULL) {
+        fprintf(stderr, "--params FILE is required (see --help)\n");
+        return -1;
+    }
+    return 0;
+}
+
+/* ---- offline replay ------------------------------------------------------------------------ */
+
+static int replay(const options_t *o, hilfw_params *p)
+{
+    FILE *f = fopen(o->replay, "r");
+    char line[512];
+    int row = 0;
+    if (f == NULL) {
+        fprintf(stderr, "%s: cannot open: %s\n", o->replay, strerror(errno));
+        return 2;
+    }
+    while (fgets(line, sizeof line, f) != NULL) {
+        double t, y, p1, p2;
+        hilfw_real u;
+        row++;
+        if (line[0] == '#' || line[0] == '\n' || line[0] == 't') {
+            continue;
+        }
+        if (sscanf(line, "%lf,%lf,%lf,%lf", &t, &y, &p1, &p2) != 4) {
+            fprintf(stderr, "%s:%d: expected t,y,p1,p2\n", o->replay, row);
+            fclose(f);
+            return 2;
+        }
+        u = hilfw_ctl_step(&p->controller, (hilfw_real)t, (hilfw_real)y, (hilfw_real)p1,
+                           (hilfw_real)p2);
+        printf("%.17g,%.17g,%.17g,%d\n", (double)u, (double)p->controller.v_est,
+               (double)p->controller.a_est, p->controller.fault ? 1 : 0);
+    }
+    fclose(f);
+    return 0;
+}
+
+/* ---- SocketCAN ----------------------------------------------------------------------------- */
+
+static int open_can(const char *ifname)
+{
+    struct sockaddr_can addr;
+    struct ifreq ifr;
+    struct can_filter filters[5];
+    int s, rcvbuf = 1 << 20;
+    s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (s < 0) {
+        fprintf(stderr, "socket(PF_CAN, SOCK_RAW, CAN_RAW): %s%s\n", strerror(errno),
+                errno == EAFNOSUPPORT ? " (this kernel has no CAN support: run it in the VM "
+                                        "of tools/vcan_vm.py)" : "");
+        return -1;
+    }
+    memset(&ifr, 0, sizeof ifr);
+    if (strlen(ifname) >= sizeof ifr.ifr_name) {
+        fprintf(stderr, "interface name too long: %s\n", ifname);
+        close(s);
+        return -1;
+    }
+    strcpy(ifr.ifr_name, ifname);
+    if (ioctl(s, SIOCGIFINDEX, &ifr) < 0) {
+        fprintf(stderr, "interface %s: %s\n", ifname, strerror(errno));
+        close(s);
+        return -1;
+    }
+    /* Only the frames the controller needs, standard IDs only (filtering in the kernel). */
+    filters[0].can_id = HILFW_ID_ENCODER_POSITION;
+    filters[1].can_id = HILFW_ID_CHAMBER_PRESSURES;
+    filters[2].can_id = HILFW_ID_BENCH_HEARTBEAT;
+    filters[3].can_id = HILFW_ID_BENCH_EMERGENCY;
+    filters[4].can_id = HILFW_ID_ACCELEROMETER;
+    {
+        int i;
+        for (i = 0; i < 5; ++i) {
+            filters[i].can_mask = CAN_SFF_MASK | CAN_EFF_FLAG;
+        }
+    }
+    setsockopt(s, SOL_CAN_RAW, CAN_RAW_FILTER, filters, sizeof filters);
+    setsockopt(s, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
+    memset(&addr, 0, sizeof addr);
+    addr.can_family = AF_CAN;
+    addr.can_ifindex = ifr.ifr_ifindex;
+    if (bind(s, (struct sockaddr *)&addr, sizeof addr) < 0) {
+        fprintf(stderr, "bind %s: %s\n", ifname, strerror(errno));
+        close(s);
+        return -1;
+    }
+    return s;
+}
+
+static int64_t mono_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
+}
+
+typedef struct {
+    int sock;
+    hilfw_node node;
+    hilfw_guard enc, prs, hb, em, acc;
+    uint8_t cmd_counter, hb_counter, em_counter;
+    int last_hb_state;
+    int64_t last_hb_ns;
+    uint32_t late_cycles, send_errors, unknown;
+    int prs_trigger;         /* lockstep: a pressure frame arrived (1), repeated (2) */
+    int last_prs_raw;        /* lockstep: raw counter of the last trigger, -1 none */
+} ctl_t;
+
+static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
+{
+    struct can_frame fr;
+    memset(&fr, 0, sizeof fr);
+    fr.can_id = id;
+    fr.can_dlc = 8;
+    memcpy(fr.data, data, 8);
+    if (write(c->sock, &fr, sizeof fr) != (ssize_t)sizeof fr) {
+        c->send_errors++;
+    }
+}
+
+static void send_command(ctl_t *c, hilfw_real u, uint8_t enable, uint8_t echo)
+{
+    hilfw_valve_command m;
+    uint8_t d[8];
+    m.voltage = u;
+    m.enable = enable;
+    m.encoder_counter_echo = echo;
+    hilfw_pack_valve_command(&m, c->cmd_counter++, d);
+    send_frame(c, HILFW_ID_VALVE_COMMAND, d);
+}
+
+static void heartbeat(ctl_t *c, int64_t now_ns, int force, uint8_t flags)
+{
+    const hilfw_supervisor *s = &c->node.sup;
+    hilfw_heartbeat hb;
+    uint8_t d[8];
+    const int state = (int)s->state;
+    if (!force && state == c->last_hb_state && now_ns - c->last_hb_ns < 100000000) {
+        return;
+    }
+    if (state == HILFW_STATE_FAULT && c->last_hb_state != HILFW_STATE_FAULT) {
+        hilfw_emergency em;
+        em.fault_code = (uint8_t)s->fault;
+        em.state = (uint8_t)state;
+        em.detail = s->detail;
+        hilfw_pack_emergency(HILFW_ID_CONTROLLER_EMERGENCY, &em, c->em_counter++, d);
+        send_frame(c, HILFW_ID_CONTROLLER_EMERGENCY, d);
+    }
+    c->last_hb_state = state;
+    c->last_hb_ns = now_ns;
+    hb.state = (uint8_t)state;
+    hb.fault_code = state == HILFW_STATE_FAULT ? (uint8_t)s->fault : 0u;
+    hb.flags = (uint8_t)(flags | (s->active ? HILFW_CTRL_FLAG_ARMED : 0u));
+    hb.late_cycles = (uint16_t)(c->late_cycles > 0xFFFFu ? 0xFFFFu : c->late_cycles);
+    hilfw_pack_heartbeat(HILFW_ID_CONTROLLER_HEARTBEAT, &hb, c->hb_counter++, d);
+    send_frame(c, HILFW_ID_CONTROLLER_HEARTBEAT, d);
+}
+
+/* Handle one received frame (now_ns: the time base of the node). */
+static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t cycle)
+{
+    const uint32_t id = fr->can_id & CAN_SFF_MASK;
+    const uint32_t flags = ((fr->can_id & CAN_RTR_FLAG) ? HILFW_FRAME_REMOTE : 0u) |
+                           ((fr->can_id & CAN_EFF_FLAG) ? HILFW_FRAME_EXTENDED : 0u);
+    if (fr->can_id & CAN_ERR_FLAG) {
+        return;
+    }
+    if (id == HILFW_ID_ENCODER_POSITION) {
+        if (hilfw_guard_check(&c->enc, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+            hilfw_encoder_position m;
+            hilfw_unpack_encoder_position(fr->data, &m);
+            hilfw_node_encoder(&c->node, (double)m.position);
+        }
+    } else if (id == HILFW_ID_CHAMBER_PRESSURES) {
+        const hilfw_rx_reason r = hilfw_guard_check(&c->prs, fr->data, fr->can_dlc, flags);
+        if (r == HILFW_RX_ACCEPTED) {
+            hilfw_chamber_pressures m;
+            hilfw_unpack_chamber_pressures(fr->data, &m);
+            hilfw_node_pressures(&c->node, (double)m.p1, (double)m.p2);
+            c->prs_trigger = 1;
+        } else if (r == HILFW_RX_REPEATED) {
+            c->prs_trigger = 2;
+        } else if (c->prs_trigger == 0) {
+            c->prs_trigger = 3; /* a rejected trigger still advances one tick (as Python) */
+        }
+    } else if (id == HILFW_ID_BENCH_HEARTBEAT) {
+        if (hilfw_guard_check(&c->hb, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+            hilfw_heartbeat m;
+            hilfw_unpack_heartbeat(fr->data, &m);
+            hilfw_node_bench_heartbeat(&c->node, now_ns, cycle, m.state, m.fault_code);
+        }
+    } else if (id == HILFW_ID_BENCH_EMERGENCY) {
+        if (hilfw_guard_check(&c->em, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+            hilfw_emergency m;
+            hilfw_unpack_emergency(fr->data, &m);
+            hilfw_node_bench_emergency(&c->node, now_ns, cycle, m.fault_code);
+        }
+    } else if (id == HILFW_ID_ACCELEROMETER) {
+        (void)hilfw_guard_check(&c->acc, fr->data, fr->can_dlc, flags); /* counted, unused */
+    } else {
+        c->unknown++;
+    }
+}
+
+static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
+{
+    struct can_frame fr;
+    while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
+        handle(c, &fr, now_ns, cycle);
+    }
+}
+
+/* Lockstep: wait for the next pressure trigger frame; returns the ticks to advance (0: a
+ * repeated trigger, answer without advancing), 1 after 2 s without one (a stall). */
+static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
+{
+    const int64_t deadline = mono_ns() + 2000000000;
+    struct pollfd pfd;
+    pfd.fd = c->sock;
+    pfd.events = POLLIN;
+    c->prs_trigger = 0;
+    while (!stop_requested) {
+        struct can_frame fr;
+        const int64_t left = deadline - mono_ns();
+        if (left <= 0) {
+            return 1;
+        }
+        if (poll(&pfd, 1, (int)(left / 1000000) + 1) <= 0) {
+            continue;
+        }
+        while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
+            handle(c, &fr, next_ns, cycle);
+            if (c->prs_trigger != 0) {
+                int advance = 1;
+                if (c->prs_trigger == 2) {
+                    return 0;
+                }
+                if (c->prs_trigger == 1) {
+                    const int raw = fr.data[HILFW_COUNTER_BYTE];
+                    if (c->last_prs_raw >= 0) {
+                        advance = (raw - c->last_prs_raw) & 0xFF;
+                        if (advance > 15) {
+                            advance = 1;
+                        }
+                    }
+                    c->last_prs_raw = raw;
+                }
+                return advance;
+            }
+        }
+    }
+    return 1;
+}
+
+static int run_can(const options_t *o, hilfw_params *p)
+{
+    static ctl_t c; /* one instance; static keeps it off the stack and zeroed */
+    const int64_t period_ns = (int64_t)(p->period * 1e9 + 0.5);
+    const int64_t duration_ns = (int64_t)(o->duration_s * 1e9);
+    const int64_t arm_timeout_ns = (int64_t)(o->arm_timeout_s * 1e9);
+    const uint8_t flags = (uint8_t)(HILFW_CTRL_FLAG_FIRMWARE | (o->lockstep ? HILFW_CTRL_FLAG_LOCKSTEP : 0));
+    struct timespec next;
+    int64_t t0, wake = 0, cycle = 0, tick = 0;
+    uint8_t enc_echo = 0;
+    c.sock = open_can(o->interface);
+    if (c.sock < 0) {
+        return 1;
+    }
+    p->node.lockstep = o->lockstep != 0;
+    p->node.auto_arm = o->arm != 0;
+    hilfw_node_init(&c.node, &p->controller, &p->watchdog, &p->node);
+    hilfw_guard_init(&c.enc, HILFW_ID_ENCODER_POSITION, 15u, 3u, true);
+    hilfw_guard_init(&c.prs, HILFW_ID_CHAMBER_PRESSURES, 15u, 3u, true);
+    hilfw_guard_init(&c.hb, HILFW_ID_BENCH_HEARTBEAT, 15u, 3u, true);
+    hilfw_guard_init(&c.em, HILFW_ID_BENCH_EMERGENCY, 15u, 3u, false);
+    hilfw_guard_init(&c.acc, HILFW_ID_ACCELEROMETER, 15u, 3u, true);
+    c.last_hb_state = -1;
+    c.last_prs_raw = -1;
+    c.last_hb_ns = -1000000000000LL;
+    if (o->fifo_priority > 0) {
+        struct sched_param sp;
+        sp.sched_priority = o->fifo_priority;
+        if (sched_setscheduler(0, SCHED_FIFO, &sp) != 0) {
+            fprintf(stderr, "warning: SCHED_FIFO %d not granted: %s (running without)\n",
+                    o->fifo_priority, strerror(errno));
+        }
+        if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0) {
+            fprintf(stderr, "warning: mlockall: %s\n", strerror(errno));
+        }
+    }
+    t0 = o->lockstep ? 0 : mono_ns();
+    heartbeat(&c, t0, 1, flags);
+    clock_gettime(CLOCK_MONOTONIC, &next);
+    while (!stop_requested) {
+        int64_t sent;
+        if (o->lockstep) {
+            const int advance = wait_lockstep(&c, (tick + 1) * period_ns, cycle);
+            if (stop_requested) {
+                break;
+            }
+            if (advance == 0) {
+                send_command(&c, c.node.u, c.node.enable, enc_echo);
+                continue;
+            }
+            tick += advance;
+            wake = tick * period_ns;
+        } else {
+            next.tv_nsec += (long)period_ns;
+            while (next.tv_nsec >= 1000000000L) {
+                next.tv_nsec -= 1000000000L;
+                next.tv_sec += 1;
+            }
+            while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR &&
+                   !stop_requested) {
+            }
+            wake = mono_ns();
+            drain(&c, wake, cycle);
+        }
+        if (c.enc.synced) {
+            enc_echo = c.enc.last;
+        }
+        hilfw_node_cycle(&c.node, wake, cycle);
+        send_command(&c, c.node.u, c.node.enable, enc_echo);
+        if (!o->lockstep) {
+            const int64_t planned = (int64_t)next.tv_sec * 1000000000 + next.tv_nsec;
+            sent = mono_ns();
+            if (sent > planned + period_ns) {
+                c.late_cycles++;
+                hilfw_node_deadline(&c.node, wake, cycle, true);
+            } else {
+                hilfw_node_deadline(&c.node, wake, cycle, false);
+            }
+        }
+        heartbeat(&c, wake, 0, flags);
+        cycle++;
+        if (c.node.sup.state == HILFW_STATE_INIT && wake - t0 > arm_timeout_ns) {
+            fprintf(stderr, "not armed within %.3g s: %s\n", o->arm_timeout_s,
+                    o->arm == 0 ? "arming not requested" : "no plausible sensor frames");
+            break;
+        }
+        if (duration_ns > 0 && c.node.arm_ns >= 0 &&
+            wake - c.node.arm_ns >= duration_ns - period_ns / 2) {
+            break;
+        }
+    }
+    hilfw_sup_stop(&c.node.sup, wake, cycle);
+    send_command(&c, HILFW_R(0.0), 0u, enc_echo);
+    heartbeat(&c, wake, 1, flags);
+    if (!o->quiet) {
+        fprintf(stderr,
+                "cycles %lld, state %d, last fault %d, late cycles %u, send errors %u\n"
+                "encoder frames accepted %u rejected %u lost %u; pressure accepted %u "
+                "rejected %u; unknown %u\n",
+                (long long)cycle, (int)c.node.sup.state, (int)c.node.sup.fault, c.late_cycles,
+                c.send_errors, c.enc.counts[0], hilfw_guard_rejected(&c.enc), c.enc.lost,
+                c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.unknown);
+    }
+    close(c.sock);
+    return 0;
+}
+
+int main(int argc, char **argv)
+{
+    options_t o;
+    static hilfw_params p;
+    struct sigaction sa;
+    if (parse_args(argc, argv, &o) != 0) {
+        return 2;
+    }
+    if (hilfw_params_load(o.params, &p) != 0) {
+        return 2;
+    }
+    if (o.replay != NULL) {
+        return replay(&o, &p);
+    }
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_signal;
+    sigaction(SIGINT, &sa, NULL);
+    sigaction(SIGTERM, &sa, NULL);
+    return run_can(&o, &p);
+}
