@@ -60,7 +60,7 @@ __all__ = [
     "MULTICAST_GROUP", "VIRTUAL_CHANNEL", "TEST_AID_INTERFACES", "NETNS_ENV", "NETNS_SETUP",
     "select_bus", "open_bus", "can_filters_for", "raise_receive_buffer", "af_can_available",
     "link_info", "vcan_status", "netns_available", "netns_command", "in_private_netns",
-    "reexec_in_netns", "valid_interfaces", "is_physical",
+    "reexec_in_netns", "valid_interfaces", "is_physical", "receive_socket",
 ]
 
 DEFAULT_INTERFACE = "socketcan"
@@ -508,7 +508,8 @@ def open_bus(plan: BusPlan, *, can_filters: list[dict] | None = None,
     Args:
         plan: from :func:`select_bus`.
         can_filters: python-can filters, e.g. from :func:`can_filters_for`.
-        receive_buffer_bytes: on socketcan, raise the socket's receive buffer to this (bytes).
+        receive_buffer_bytes: raise the receive socket's buffer to this (bytes): socketcan and
+            udp_multicast; ignored by interfaces without an OS socket.
         **kwargs: extra ``can.Bus`` arguments (override the plan's).
 
     Raises:
@@ -533,11 +534,26 @@ def open_bus(plan: BusPlan, *, can_filters: list[dict] | None = None,
         bus = can.Bus(interface=plan.interface, channel=plan.channel, **options)
     except Exception as exc:  # drivers raise CanError, OSError, ImportError, ValueError ...
         raise BusUnavailableError(_open_error(plan, exc)) from exc
-    if receive_buffer_bytes and plan.interface == "socketcan":
-        sock = getattr(bus, "socket", None)
+    if receive_buffer_bytes:
+        sock = receive_socket(bus)
         if sock is not None:
-            raise_receive_buffer(sock, receive_buffer_bytes)
+            try:
+                raise_receive_buffer(sock, receive_buffer_bytes)
+            except OSError:
+                pass  # keep the kernel's default; the bus works, only with a smaller buffer
     return bus
+
+
+def receive_socket(bus: can.BusABC) -> socket.socket | None:
+    """The OS socket a bus receives on, where there is one (socketcan, udp_multicast), or None.
+
+    udp_multicast keeps its socket in python-can's private ``_multicast._socket``: reached with
+    ``getattr`` so a python-can change degrades to "no buffer change", not an error.
+    """
+    if isinstance(getattr(bus, "socket", None), socket.socket):
+        return bus.socket
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    return sock if isinstance(sock, socket.socket) else None
 
 
 def _open_error(plan: BusPlan, exc: Exception) -> str:

@@ -270,7 +270,9 @@ RECEIVER = textwrap.dedent(r"""
     codecs = load_codecs()
     plan = buses.select_bus("udp_multicast")
     assert not plan.needs_netns
-    bus = buses.open_bus(plan)
+    bus = buses.open_bus(plan, receive_buffer_bytes=1 << 21)
+    import socket as _socket
+    rcvbuf = buses.receive_socket(bus).getsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF)
     guard = FrameGuard(codecs.encoder_position)
     valve = FrameGuard(codecs.valve_command)
     disp = Dispatcher([guard, valve])
@@ -291,7 +293,7 @@ RECEIVER = textwrap.dedent(r"""
     sender.wait(timeout=10)
     bus.shutdown()
     print(json.dumps({"positions": positions, "counts": disp.counts(),
-                      "sender_rc": sender.returncode}))
+                      "sender_rc": sender.returncode, "rcvbuf": rcvbuf}))
 """)
 
 SENDER = textwrap.dedent(r"""
@@ -338,6 +340,7 @@ def test_udp_multicast_round_trip_between_two_processes_in_a_private_namespace()
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["sender_rc"] == 0
+    assert report["rcvbuf"] >= 1 << 21          # root: SO_RCVBUFFORCE on the UDP socket
     expected = [0.001 * c for c in range(10)] + [0.011]
     assert report["positions"] == pytest.approx(expected, abs=0.5e-7)
     enc = report["counts"]["EncoderPosition"]
