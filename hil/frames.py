@@ -15,6 +15,7 @@ API (all physical values in SI: m, Pa, m/s^2, V)::
     enc.pack_into(buf, position_m, status, counter)   # writes bytes 0..7, CRC included
     position_m, status, counter = enc.unpack(data)      # no CRC check here: see FrameGuard
     msg = enc.new_message()                     # a reusable can.Message with its own bytearray
+    codecs.received_by("Controller")            # IDs the DBC says a node receives (for filters)
     enc.pack_into(msg.data, ...); bus.send(msg)
 
     codecs.chamber_pressures   .pack_into(buf, p1_pa, p2_pa, status, counter)
@@ -320,6 +321,23 @@ class FrameCodecs:
 
     def __iter__(self):
         return iter(self.by_name.values())
+
+    def received_by(self, node: str) -> list[int]:
+        """Frame IDs whose DBC receivers include ``node`` ("Controller" or "Bench"), sorted.
+
+        For kernel filters: ``open_bus(plan, can_filters=can_filters_for(codecs.received_by(
+        "Controller")))``.
+
+        Raises:
+            UserInputError: ``node`` is not a node (BU_) of the DBC.
+        """
+        nodes = [n.name for n in self.database.nodes]
+        if node not in nodes:
+            raise UserInputError(f"{self.dbc_path}: no node {node!r}; the DBC's nodes are "
+                                 + ", ".join(nodes))
+        wanted = {c.name for c in self}
+        return sorted(m.frame_id for m in self.database.messages
+                      if m.name in wanted and node in m.receivers)
 
 
 def _raw_limits(sig, spec: SignalSpec, where: str) -> tuple[int, int]:

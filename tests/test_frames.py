@@ -345,3 +345,10 @@ def test_guard_crc_agrees_with_e2e_on_random_frames():
         e2e.seal(ENC.frame_id, data, data[6])
         assert guard.check(can.Message(arbitration_id=ENC.frame_id, data=data,
                                        is_extended_id=False)) == ACCEPTED
+
+
+def test_received_by_follows_the_dbc_receivers():
+    assert CODECS.received_by("Controller") == [0x011, 0x030, 0x031, 0x032, 0x702]
+    assert CODECS.received_by("Bench") == [0x010, 0x020, 0x701]
+    with pytest.raises(UserInputError, match="no node 'Valve'; the DBC's nodes are Controller, Bench"):
+        CODECS.received_by("Valve")
