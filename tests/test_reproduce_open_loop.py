@@ -70,6 +70,21 @@ def test_noise_amplification_section_4b():
         assert row["noise_std2"] > row["noise_std1"] > 0.03 / 10, label
 
 
+def test_dynamic_gains_grow_under_noise_and_the_reset_keeps_them_bounded():
+    result = paper.gain_growth(dt=1e-3, duration=40.0, window=10.0, reset_period=10.0)
+    runs = result["runs"]
+    free, reset, od = runs["N2OD"], runs["N2OD reset every 10 s"], runs["2OD"]
+    grow = free["noise_std2_per_window"]
+    assert all(b > a for a, b in zip(grow, grow[1:]))           # h'' noise grows window by window
+    assert grow[-1] > 2.0 * grow[0]
+    lam = free["lambda1_hat_max_per_window"]
+    assert all(b > a for a, b in zip(lam, lam[1:]))
+    flat = reset["noise_std2_per_window"]
+    assert max(flat) < 1.1 * min(flat)                         # reset: stationary
+    assert max(reset["lambda1_hat_max_per_window"]) < 1.1 * reset["lambda1_hat_max_per_window"][0]
+    assert max(od["noise_std2_per_window"]) < 1.1 * min(od["noise_std2_per_window"][1:])
+
+
 def test_noise_is_reproducible_from_the_seed():
     a = paper.noise(dt=1e-3, duration=6.0, transient=3.0, seed=3)
     b = paper.noise(dt=1e-3, duration=6.0, transient=3.0, seed=3)
@@ -132,10 +147,11 @@ def test_cli_table1_text_shows_paper_beside_ours(tmp_path):
 
 def test_cli_noise_and_frequency(tmp_path):
     result = _invoke(["reproduce", "noise", "--dt", "1e-3", "--duration", "6", "--transient", "3",
-                      "--out", str(tmp_path / "n"), "--json"])
+                      "--growth-duration", "20", "--out", str(tmp_path / "n"), "--json"])
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert data["paper"]["ratio_second_derivative"] == 7.0
+    assert len(data["gain_growth"]["runs"]["N2OD"]["noise_std2_per_window"]) == 2
     assert (tmp_path / "n" / "noise.png").stat().st_size > 20000
     result = _invoke(["reproduce", "frequency", "--dt", "1e-3", "--out", str(tmp_path / "f")])
     assert result.exit_code == 0, result.output
@@ -149,6 +165,7 @@ def test_cli_noise_and_frequency(tmp_path):
     (["table1", "--duration", "3"], "--duration must leave more than"),
     (["table1", "--transient", "-1"], "--transient must be >= 0"),
     (["noise", "--std", "-0.1"], "--std must be >= 0"),
+    (["noise", "--growth-duration", "5"], "--growth-duration must be 0 (skip) or >= 20 s"),
     (["frequency", "--dt", "0.5"], "--dt must be in (0, 0.01]"),
 ])
 def test_cli_bad_arguments_exit_2_with_a_message(tmp_path, args, message):

@@ -159,24 +159,33 @@ def table1_command(dt: float, duration: float, transient: float, out: str | None
               help="start-up time excluded (s)")
 @click.option("--std", type=float, default=0.03, show_default=True, help="noise std (unit of h)")
 @click.option("--seed", type=int, default=0, show_default=True, help="noise generator seed")
+@click.option("--growth-duration", type=float, default=60.0, show_default=True,
+              help="length (s) of the dynamic-gain growth run (N2OD with and without a 10 s gain "
+                   "reset); 0 skips it")
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="output folder (default out/noise)")
 @click.option("--json", "as_json", is_flag=True, help="print the numbers as JSON")
 def noise_command(dt: float, duration: float, transient: float, std: float, seed: int,
-                  out: str | None, as_json: bool) -> None:
+                  growth_duration: float, out: str | None, as_json: bool) -> None:
     """Section IV-B: h(t) plus white Gaussian noise (std 0.03); noise amplification of each
     algorithm on h' and h'' at the paper's gains, and the 2OD/N2OD ratio next to the paper's
     "7 times". The noise part of an estimate is its difference with the same differentiator's
-    estimate on the noise-free signal."""
+    estimate on the noise-free signal. A longer run then shows N2OD's h'' noise growing with its
+    dynamic gains, and the paper's remedy (resetting them) keeping it flat."""
     from hil.differentiators import paper
 
     _check_times(dt, duration, transient, 1.0)
     if not (math.isfinite(std) and std >= 0):
         raise UserInputError(f"--std must be >= 0, got {std}")
+    if not (math.isfinite(growth_duration) and (growth_duration == 0 or growth_duration >= 20)):
+        raise UserInputError(f"--growth-duration must be 0 (skip) or >= 20 s, got {growth_duration}")
     folder = _out_dir(out, "noise")
-    with _bar(6, "noise") as bar:
+    with _bar(6 + 3 * (growth_duration > 0), "noise") as bar:
         result = paper.noise(dt=dt, duration=duration, transient=transient, std=std, seed=seed,
                              keep_series=True, progress=bar.update)
+        if growth_duration > 0:
+            result["gain_growth"] = paper.gain_growth(dt=dt, duration=growth_duration, std=std,
+                                                      seed=seed, progress=bar.update)
     json_path = _write(folder, "noise", result)
     png = folder / "noise.png"
     _plot_estimates(png, f"Section IV-B: h(t) + N(0, {std:g}^2), dt = {dt:g} s",
@@ -200,6 +209,17 @@ def noise_command(dt: float, duration: float, transient: float, std: float, seed
     for label, r in result["ratio_2od_over_n2od"].items():
         click.echo(f"{label} / N2OD noise: h' {r['first']:.2f} times, h'' {r['second']:.2f} times "
                    f"(paper: h'' 7 times lower with N2OD)")
+    growth = result.get("gain_growth")
+    if growth:
+        g = growth["settings"]
+        click.echo(f"Dynamic-gain growth: std(h'' noise) per {g['window_s']:g} s window over "
+                   f"{g['duration_s']:g} s (windows start at {g['window_starts_s'][0]:g} s):")
+        for label, run in growth["runs"].items():
+            stds = " ".join(f"{x:.2f}" for x in run["noise_std2_per_window"])
+            click.echo(f"  {label:26} {stds}")
+            if run["lambda1_hat_max_per_window"]:
+                lams = " ".join(f"{x:.2f}" for x in run["lambda1_hat_max_per_window"])
+                click.echo(f"  {'  (max lambda1_hat)':26} {lams}")
     click.echo(f"Wrote {json_path} and {png}")
 
 

@@ -198,6 +198,58 @@ def noise(dt: float = 1e-4, duration: float = 15.0, transient: float = 5.0, std:
     return out
 
 
+def gain_growth(dt: float = 1e-4, duration: float = 60.0, window: float = 10.0,
+                reset_period: float = 10.0, std: float = 0.03, seed: int = 0,
+                progress=None) -> dict:
+    """The paper's remark that the dynamic gains must be reset, measured: on the noisy h(t) of
+    section IV-B, N2OD (K0 = 7, K1 = 4) with and without ``reset_period``, 2OD (8, 7, 3) beside.
+
+    lambda1_hat integrates |s_1|^(3/2), which noise keeps away from zero, so it grows without
+    bound and with it the noise on h''. Reported per window of ``window`` s: the h'' noise std
+    and (N2OD) the largest lambda1_hat.
+
+    Args:
+        dt: sampling period (s).
+        duration: simulated time (s).
+        window: length of each statistics window (s).
+        reset_period: N2OD's gain reset period for the second run (s).
+        std: noise standard deviation (unit of h).
+        seed: seed of numpy's default generator.
+        progress: optional callable ``progress(n)``.
+    """
+    omega = OMEGA_TABLE1
+    t = np.arange(int(round(duration / dt))) * dt
+    clean = np.cos(omega * t)
+    noisy = clean + np.random.default_rng(seed).normal(0.0, std, t.size)
+    starts = np.arange(0.0, duration - window + 1e-9, window)
+    runs = {}
+    for label, name, gains in (
+            ("N2OD", "n2od", {"k0": 7.0, "k1": 4.0}),
+            (f"N2OD reset every {reset_period:g} s", "n2od",
+             {"k0": 7.0, "k1": 4.0, "reset_period": reset_period}),
+            ("2OD", "2od", {"lambdas": (8.0, 7.0, 3.0)})):
+        diff = make(name, dt, **gains)
+        step = diff.step
+        part, lambda1 = [], []
+        for f in noisy.tolist():  # the same numbers as differentiate(), plus the gain
+            part.append(step(f)[2])
+            lambda1.append(getattr(diff, "lambda1", 0.0))
+        part = np.array(part) - differentiate(diff, clean)[:, 2]
+        lambda1 = np.array(lambda1)
+        windows = [(t >= s) & (t < s + window) for s in starts]
+        runs[label] = {
+            "settings": diff.settings(),
+            "noise_std2_per_window": [float(np.std(part[m])) for m in windows],
+            "lambda1_hat_max_per_window": ([float(np.max(lambda1[m])) for m in windows]
+                                           if name == "n2od" else None),
+        }
+        if progress:
+            progress(1)
+    return {"settings": {"dt_s": dt, "duration_s": duration, "window_s": window, "std": std,
+                         "seed": seed, "window_starts_s": starts.tolist()},
+            "runs": runs}
+
+
 # Fig. 2's frequency sequence: (frequency Hz, duration s). Each segment is a whole number of
 # periods plus, for the first, a quarter, so every switch happens at a peak of h1 where h1' = 0:
 # h1 and h1' stay continuous, h1'' jumps (its size is part of what the test shows).
