@@ -94,6 +94,14 @@ def interval_stats(values: np.ndarray) -> dict:
             "p99": float(p[2]), "p99.9": float(p[3]), "max": float(values.max())}
 
 
+def _top(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k largest values, largest first (ties: earliest first)."""
+    if len(values) > 4 * k:
+        part = np.argpartition(-values, k)[:k]
+        return part[np.lexsort((part, -values[part]))]
+    return np.argsort(-values, kind="stable")[:k]
+
+
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start index and length of each run of True in a boolean array."""
     padded = np.concatenate(([False], mask, [False]))
@@ -123,7 +131,7 @@ def _counter_analysis(counters: np.ndarray, dt: np.ndarray, period: float | None
     skipped = np.where(step > 1, step - 1, 0) + 256 * wraps
     skipped = np.where(repeated, 0, np.where(step == 0, 256 * wraps - 1, skipped))
     events = np.flatnonzero(skipped > 0)
-    top = events[np.argsort(-skipped[events], kind="stable")[:worst]]
+    top = events[_top(skipped[events], worst)]
     return {
         "checked": int(len(counters)),
         "skipped": int(skipped.sum()),
@@ -153,6 +161,7 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
             bad_crc = ~wrong_length & ~crc_ok_vector(np.full(n, can_id, np.uint32), data)
     trusted = ~(wrong_length | bad_crc)
     ti = idx[trusted]
+    log_arrays.setdefault("trusted", {})[key] = ti
     tt = t[trusted]
     dt = np.diff(tt)
     if spec is not None and spec.period:
@@ -183,7 +192,7 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
                            "max_abs": float(np.abs(jitter).max())}
         gap = np.flatnonzero(dt > opts.gap_periods * period)
         missing = np.maximum(np.round(dt[gap] / period) - 1, 0).astype(np.int64)
-        order = np.argsort(-dt[gap], kind="stable")[:opts.worst]
+        order = _top(dt[gap], opts.worst)
         out["gaps"] = {"threshold_s": opts.gap_periods * period, "count": int(len(gap)),
                        "missing_frames": int(missing.sum()),
                        "longest": [dict(where(int(ti[gap[k]])), length_s=float(dt[gap[k]]),
@@ -191,7 +200,7 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
                        "total_time_s": float(dt[gap].sum())}
         short = dt < opts.burst_fraction * period
         starts, lengths = _runs(short)
-        order = np.argsort(-lengths, kind="stable")[:opts.worst]
+        order = _top(lengths, opts.worst)
         out["bursts"] = {"threshold_s": opts.burst_fraction * period, "count": int(len(starts)),
                          "frames": int((lengths + 1).sum()),
                          "largest": [dict(where(int(ti[starts[k]])), frames=int(lengths[k] + 1),
@@ -221,7 +230,7 @@ def _pair_latency(log_arrays, stim_idx, resp_idx, echo_byte, where, opts) -> dic
     out["next"] = interval_stats(lat_next)
     out["next"]["unanswered"] = int(len(stim_idx) - answered.sum())
     out["next"]["worst"] = [dict(where(int(stim_idx[answered][k])), latency_s=float(lat_next[k]))
-                            for k in np.argsort(-lat_next, kind="stable")[:opts.worst].tolist()]
+                            for k in _top(lat_next, opts.worst).tolist()]
     series = {"next": lat_next, "next_t": t[stim_idx[answered]]}
     lat_echo = None
     if echo_byte is not None:
@@ -245,7 +254,11 @@ def _pair_latency(log_arrays, stim_idx, resp_idx, echo_byte, where, opts) -> dic
         changes = np.concatenate(([True], stim_counter[1:] != stim_counter[:-1]))
         run_start = np.maximum.accumulate(np.where(changes, np.arange(len(stim_idx)), 0))
         stim_of = run_start[cand[matched]]
-        first_stim, first_pos = np.unique(stim_of, return_index=True)  # earliest response each
+        if len(stim_of) < 2 or (np.diff(stim_of) >= 0).all():  # the usual order: no sort needed
+            first_pos = np.flatnonzero(np.concatenate(([True], stim_of[1:] != stim_of[:-1])))
+            first_stim = stim_of[first_pos]
+        else:
+            first_stim, first_pos = np.unique(stim_of, return_index=True)  # earliest response each
         first_resp = resp_idx[matched[first_pos]]
         lat_echo = t[first_resp] - t[stim_idx[first_stim]]
         echo_out = interval_stats(lat_echo)
@@ -255,7 +268,7 @@ def _pair_latency(log_arrays, stim_idx, resp_idx, echo_byte, where, opts) -> dic
             "stale_responses": int(len(matched) - len(first_stim)),
             "never_echoed_stimuli": int(len(stim_idx) - len(first_stim)),
             "worst": [dict(where(int(stim_idx[first_stim[k]])), latency_s=float(lat_echo[k]))
-                      for k in np.argsort(-lat_echo, kind="stable")[:opts.worst].tolist()],
+                      for k in _top(lat_echo, opts.worst).tolist()],
         })
         out["echo"] = echo_out
         series["echo"] = lat_echo
@@ -365,6 +378,7 @@ def _analyse_channel(log: FrameLog, arrays: dict, channel: str, specs: dict,
     # latency pair: trusted frames only
     stim = _trusted_indices(arrays, (opts.stimulus_id, False), specs)
     resp = _trusted_indices(arrays, (opts.response_id, False), specs)
+    arrays.pop("trusted", None)
     resp_spec = specs.get((opts.response_id, False))
     echo_byte = resp_spec.echo_byte if resp_spec is not None else None
     lat = _pair_latency(arrays, stim, resp, echo_byte, where, opts)
@@ -393,6 +407,11 @@ def _analyse_channel(log: FrameLog, arrays: dict, channel: str, specs: dict,
 
 
 def _trusted_indices(arrays, key, specs) -> np.ndarray:
+    """Indices (time order) of the trusted frames of one ID: remote and error frames never."""
+    known = arrays.get("trusted", {}).get(key)
+    if known is not None:  # computed by the per-ID analysis (same rules, remote frames excluded)
+        flags = arrays["flags"][known]
+        return np.sort(known[(flags & (FLAG_ERROR | FLAG_REMOTE)) == 0]).astype(np.int64)
     can_id, extended = key
     flags = arrays["flags"]
     sel = (arrays["can_id"] == can_id) & (((flags & FLAG_EXTENDED) != 0) == extended) \

@@ -98,6 +98,9 @@ def _stuff_tables(width: int) -> tuple[np.ndarray, np.ndarray]:
 
 _STUFF8_NEXT, _STUFF8_COUNT = _stuff_tables(8)
 _STUFF7_NEXT, _STUFF7_COUNT = _stuff_tables(7)
+# one flat table for the hot loop: index state * 256 + byte -> next_state << 2 | stuff bits (<= 2)
+assert _STUFF8_COUNT.max() <= 3
+_STUFF8_PACKED = ((_STUFF8_NEXT.astype(np.uint16) << 2) | _STUFF8_COUNT).astype(np.uint16).ravel()
 
 
 def _header_bits(can_id: int, extended: bool, remote: bool, dlc_code: int) -> list[int]:
@@ -168,6 +171,13 @@ def frame_bits(can_id: np.ndarray, flags: np.ndarray, dlc: np.ndarray,
     remote = (flags & FLAG_REMOTE) != 0
     fd = (flags & FLAG_FD) != 0
     error = (flags & FLAG_ERROR) != 0
+    if not (flags & (FLAG_EXTENDED | FLAG_REMOTE | FLAG_FD | FLAG_ERROR)).any():
+        # the usual HIL log: classic data frames with 11-bit IDs only
+        payload = dlc.astype(np.int32)
+        return {"nominal": 47 + 8 * payload,
+                "exact": _exact_classic(can_id, extended, remote, np.minimum(dlc, 8).astype(
+                    np.int32), data),
+                "worst": 55 + 10 * payload}
     payload = np.where(remote, 0, dlc.astype(np.int32))
     nominal = np.where(extended, 67, 47) + 8 * payload
     worst = np.where(extended, 80, 55) + 10 * payload
@@ -212,18 +222,27 @@ def _exact_classic(can_id, extended, remote, dlc, data) -> np.ndarray:
     stuffed = stuffed0[inverse].astype(np.int32)
     payload = np.where(remote, 0, dlc)
     all_full = bool((payload == 8).all())  # the usual case: no masking needed
-    for j in range(8):
-        active = None if all_full else payload > j
-        if active is not None and not active.any():
+    if all_full:
+        state = state.astype(np.uint16)
+        stuffed = stuffed.astype(np.uint16)
+        for j in range(8):
+            byte = data[:, j]
+            new_crc = ((crc >> 7) ^ byte) & 0xFF
+            crc <<= 8
+            crc &= 0x7FFF
+            crc ^= CRC15_TABLE.take(new_crc)
+            packed = _STUFF8_PACKED.take((state << 8) | byte)
+            stuffed += packed & 3
+            state = packed >> 2
+        state = state.astype(np.uint8)
+        stuffed = stuffed.astype(np.int32)
+    for j in range(0 if not all_full else 8, 8):
+        active = payload > j
+        if not active.any():
             break
         byte = data[:, j]
         new_crc = CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF] ^ ((crc << 8) & 0x7FFF)
-        if active is None:
-            crc = new_crc
-            stuffed += _STUFF8_COUNT[state, byte]
-            state = _STUFF8_NEXT[state, byte]
-            continue
-        crc = np.where(active, new_crc, crc)
+        crc = np.where(active, new_crc, crc).astype(np.uint16)
         stuffed += np.where(active, _STUFF8_COUNT[state, byte], 0)
         state = np.where(active, _STUFF8_NEXT[state, byte], state)
     high = (crc >> 7) & 0xFF

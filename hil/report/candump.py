@@ -99,23 +99,22 @@ def _split_time(text: str) -> tuple[int, float]:
     return int(whole), (int(frac) / 10 ** len(frac) if frac else 0.0)
 
 
-def _fixed_length_newlines(buf: np.ndarray) -> np.ndarray | None:
+def _fixed_length_newlines(buf: np.ndarray, raw: bytes) -> np.ndarray | None:
     """Newline positions if every line has the length of the first (the usual candump file:
     one channel, 8-byte frames, 11-bit IDs), found without scanning for them; else None."""
-    raw = buf.data
-    first = bytes(raw[:512]).find(b"\n")
+    first = raw.find(b"\n", 0, 512)
     step = first + 1
     if first <= 0 or len(buf) % step:
         return None
     count = len(buf) // step
-    if count < 2 or not (buf[first::step] == 10).all() or bytes(raw).count(b"\n") != count:
+    if count < 2 or not (buf[first::step] == 10).all() or raw.count(b"\n") != count:
         return None
     return np.arange(first, len(buf), step, dtype=np.int64)
 
 
-def _lines(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+def _lines(buf: np.ndarray, raw: bytes) -> tuple[np.ndarray, np.ndarray, bool]:
     """Start and end (exclusive, without CR/LF and trailing blanks) of every line."""
-    newlines = _fixed_length_newlines(buf)
+    newlines = _fixed_length_newlines(buf, raw)
     if newlines is None:
         newlines = np.flatnonzero(buf == 10)
     starts = np.concatenate(([0], newlines + 1)).astype(np.int64)
@@ -153,13 +152,31 @@ def _rows(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
     return windows[starts]
 
 
+def _all_columns(matrix: np.ndarray) -> np.ndarray:
+    """Row-wise all() of a narrow boolean matrix (column by column: faster than .all(axis=1))."""
+    ok = matrix[:, 0].copy() if matrix.shape[1] else np.ones(len(matrix), dtype=bool)
+    for k in range(1, matrix.shape[1]):
+        ok &= matrix[:, k]
+    return ok
+
+
+def _equal_columns(rows: np.ndarray, first: int, expected: np.ndarray) -> np.ndarray:
+    """Rows whose bytes first..first+len(expected) equal ``expected``."""
+    ok = np.ones(len(rows), dtype=bool)
+    for k, value in enumerate(expected.tolist()):
+        ok &= rows[:, first + k] == value
+    return ok
+
+
 def _hex_value(chars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Integer value of rows of hex digits, and whether every digit of the row is valid."""
     digits = _HEX[chars]
-    ok = (digits >= 0).all(axis=1)
+    ok = np.ones(len(chars), dtype=bool)
     value = np.zeros(len(chars), dtype=np.int64)
     for k in range(chars.shape[1]):
-        value = (value << 4) | np.maximum(digits[:, k], 0)
+        column = digits[:, k]
+        ok &= column >= 0
+        value = (value << 4) | np.maximum(column, 0)
     return value, ok
 
 
@@ -175,9 +192,10 @@ def _decimal(chars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         chars = chars[:, 1:]
     if chars.shape[1]:
         pairs = _DEC_PAIR[np.ascontiguousarray(chars).view(np.uint16)]
-        ok &= (pairs >= 0).all(axis=1)
         for k in range(pairs.shape[1]):
-            value = value * 100 + pairs[:, k]
+            column = pairs[:, k]
+            ok &= column >= 0
+            value = value * 100 + column
     return value, ok
 
 
@@ -200,7 +218,7 @@ def _hex_bytes(chars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return data, np.ones(n, dtype=bool)
     pairs = np.ascontiguousarray(chars).view(np.uint16)
     values = _HEX_PAIR[pairs]
-    ok = (values >= 0).all(axis=1)
+    ok = _all_columns(values >= 0)
     data[:, :width // 2] = values
     return data, ok
 
@@ -335,7 +353,7 @@ def _apply_log_template(buf, starts, ends, t):
         ok = (rows[:, 0] == ord("(")) & (rows[:, t["close"]] == ord(")")) \
             & (rows[:, t["close"] + 1] == ord(" ")) & (rows[:, t["chan_end"]] == ord(" ")) \
             & (rows[:, t["hash"]] == ord("#"))
-        ok &= (rows[:, t["chan_start"]:t["chan_end"]] == chan).all(axis=1)
+        ok &= _equal_columns(rows, t["chan_start"], chan)
         timestamp, ok_t = _timestamps(rows, 1, t["dot"], t["close"], t["origin"])
         id_value, ok_id = _hex_value(rows[:, t["chan_end"] + 1:t["hash"]])
         ok &= ok_t & ok_id
@@ -447,8 +465,8 @@ def _apply_text_template(buf, starts, ends, t):
             & (rows[:, t["bracket"]] == ord("[")) & (rows[:, t["bracket"] + 2] == ord("]")) \
             & (rows[:, chan_end] == ord(" ")) & (rows[:, id_end] == ord(" "))
         if t["open"]:
-            ok &= (rows[:, :t["open"]] == ord(" ")).all(axis=1)
-        ok &= (rows[:, t["chan_start"]:chan_end] == chan).all(axis=1)
+            ok &= _equal_columns(rows, 0, np.full(t["open"], ord(" "), dtype=np.uint8))
+        ok &= _equal_columns(rows, t["chan_start"], chan)
         timestamp, ok_t = _timestamps(rows, t["open"] + 1, t["dot"], t["close"], t["origin"])
         id_value, ok_id = _hex_value(rows[:, t["id_start"]:id_end])
         ok &= ok_t & ok_id
@@ -461,7 +479,7 @@ def _apply_text_template(buf, starts, ends, t):
             if dlc:
                 block = rows[sel, t["data"]:end]  # "XX XX XX": drop every third column
                 keep = np.arange(block.shape[1]) % 3 != 2
-                ok_sep = (block[:, ~keep] == ord(" ")).all(axis=1)
+                ok_sep = _all_columns(block[:, ~keep] == ord(" "))
                 if length > end:  # a data byte is followed by a blank (ascii column), not a digit
                     ok_sep &= rows[sel, end] == ord(" ")
                 data, ok_d = _hex_bytes(block[:, keep])
@@ -480,7 +498,7 @@ def _apply_text_template(buf, starts, ends, t):
 
 def _parse(raw: bytes, template_of, apply_template, parse_line) -> ParsedLines:
     buf = np.frombuffer(raw, dtype=np.uint8)
-    starts, ends, ends_with_newline = _lines(buf)
+    starts, ends, ends_with_newline = _lines(buf, raw)
     nonempty = ends > starts
     line_numbers = np.flatnonzero(nonempty) + 1
     starts, ends = starts[nonempty], ends[nonempty]
