@@ -67,6 +67,23 @@ def test_diff_with_fixed_dt_and_levant_gains(tmp_path):
     assert np.array_equal(data[:, 3:], differentiate("levant", x, 1e-3, order=3, C=2.0))
 
 
+def test_diff_cascade_second_block_gains(tmp_path):
+    x = np.sin(np.arange(1500) * 1e-3)
+    src, out = tmp_path / "log.csv", tmp_path / "est.csv"
+    src.write_text("x\n" + "\n".join(repr(float(v)) for v in x) + "\n")
+    result = _run([str(src), "--column", "x", "--dt", "1e-3", "--algo", "st-cascade",
+                   "--lambdas", "3,4", "--lambdas2", "5,6", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    _, _, data = _read_out(out)
+    expected = differentiate("st-cascade", x, 1e-3, lambdas=(3, 4), lambdas2=(5, 6))
+    assert np.array_equal(data[:, 3:], expected)
+    result = _run([str(src), "--column", "x", "--dt", "1e-3", "--algo", "n1od-cascade",
+                   "--k0", "20", "--k0-2", "30", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    _, _, data = _read_out(out)
+    assert np.array_equal(data[:, 3:], differentiate("n1od-cascade", x, 1e-3, k0=20, k0_2=30))
+
+
 @pytest.mark.parametrize("edit,message", [
     (lambda lines: lines.__setitem__(10, "0.0085,abc,1e5"), "log.csv:11: column 'position': 'abc' is not a number"),
     (lambda lines: lines.__setitem__(10, "0.0085,nan,1e5"), "log.csv:11: column 'position': 'nan' is not finite"),

@@ -127,7 +127,12 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
 @click.option("--lambdas", default=None, help="Levant-family gains lambda_0,...,lambda_n")
 @click.option("-C", "--lipschitz", type=float, default=None,
               help="Levant family: bound on |f^(n+1)| for rule (3), instead of --lambdas")
+@click.option("--lambdas2", default=None, help="st-cascade: gains of the second block")
+@click.option("--lipschitz2", type=float, default=None,
+              help="st-cascade: bound on |f^(3)| for the second block, instead of --lambdas2")
 @click.option("--k0", type=float, default=None, help="n1od/n2od: linear gain K0 (1/s)")
+@click.option("--k0-2", "k0_2", type=float, default=None,
+              help="n1od-cascade: K0 of the second block (default --k0)")
 @click.option("--k1", type=float, default=None, help="n2od: linear gain K1 (1/s)")
 @click.option("--lambda-init", default=None, help="n1od/n2od: initial dynamic gains, comma-separated")
 @click.option("--reset-period", type=float, default=None,
@@ -141,8 +146,9 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
               required=True, help="output CSV")
 @click.option("--json", "as_json", is_flag=True, help="print a JSON summary")
 def command(input_csv: Path, algo: str, column: str, dt: float | None, time_column: str | None,
-            max_jitter: float, order, lambdas, lipschitz, k0, k1, lambda_init, reset_period,
-            lambda_max, output_kind, discretization, out_csv: Path, as_json: bool) -> None:
+            max_jitter: float, order, lambdas, lipschitz, lambdas2, lipschitz2, k0, k0_2, k1,
+            lambda_init, reset_period, lambda_max, output_kind, discretization, out_csv: Path,
+            as_json: bool) -> None:
     """Differentiate the column --column of INPUT_CSV with --algo and write the estimates
     (the signal and its derivatives up to the algorithm's order) to --out.
 
@@ -152,10 +158,13 @@ def command(input_csv: Path, algo: str, column: str, dt: float | None, time_colu
 
     if not (math.isfinite(max_jitter) and max_jitter >= 0):
         raise UserInputError(f"--max-jitter must be >= 0, got {max_jitter}")
-    gains = {"order": order, "C": lipschitz, "k0": k0, "k1": k1, "reset_period": reset_period,
-             "lambda_max": lambda_max, "output": output_kind, "discretization": discretization}
+    gains = {"order": order, "C": lipschitz, "C2": lipschitz2, "k0": k0, "k0_2": k0_2, "k1": k1,
+             "reset_period": reset_period, "lambda_max": lambda_max, "output": output_kind,
+             "discretization": discretization}
     if lambdas is not None:
         gains["lambdas"] = _floats(lambdas, "--lambdas")
+    if lambdas2 is not None:
+        gains["lambdas2"] = _floats(lambdas2, "--lambdas2")
     if lambda_init is not None:
         gains["lambda_init"] = _floats(lambda_init, "--lambda-init")
     gains = {k: v for k, v in gains.items() if v is not None}
