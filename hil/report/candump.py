@@ -144,7 +144,8 @@ def _rows(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
     stride = int(starts[1] - starts[0]) if n > 1 else width + 1
     first = int(starts[0])
     if stride >= width and first + stride * (n - 1) + width <= len(buf) \
-            and starts[-1] - first == stride * (n - 1) and (np.diff(starts) == stride).all():
+            and starts[-1] - first == stride * (n - 1) \
+            and (n < 3 or (starts[1:] - starts[:-1] == stride).all()):
         # equally spaced lines (one length, one line ending): a strided view, no copy at all
         return np.lib.stride_tricks.as_strided(buf[first:], shape=(n, width), strides=(stride, 1),
                                                writeable=False)
@@ -254,11 +255,8 @@ def _collect(n: int, pieces: list):
     if not pieces:
         return mask, None
     if len(pieces) == 1:
-        idx, f = pieces[0]
+        idx, f = pieces[0]  # indices ascending: flatnonzero of a selection of ascending candidates
         mask[idx] = True
-        if len(idx) > 1 and (np.diff(idx) < 0).any():
-            order = np.argsort(idx, kind="stable")
-            f = {k: v[order] for k, v in f.items()}
         return mask, f
     idx = np.concatenate([p[0] for p in pieces])
     order = np.argsort(idx, kind="stable")
