@@ -1,8 +1,10 @@
 """Cost of the differentiators: microseconds per online ``step`` and offline samples per second.
 
 Baseline, measured in the same run: a backward finite difference written as the same kind of
-object (``step(f) -> (f, df)``, two attribute reads and writes). It is the cheapest differentiator
-one can write in CPython, so ``ratio`` says how many finite-difference steps one step costs.
+object (``step(f) -> (f, df)``, two attribute reads and writes), stepped by the same loops (a
+plain loop online; offline the ``np.fromiter(map(step, samples))`` that ``differentiate`` runs).
+It is the cheapest differentiator one can write in CPython, so ``ratio_to_baseline`` says how many
+finite-difference steps one step costs (online) or what fraction of its throughput (offline).
 The aim is under 2 us per N2OD step.
 """
 from __future__ import annotations
@@ -78,10 +80,9 @@ def run(quick: bool = False) -> dict:
         online[key] = {"us_per_step": round(us, 4), "ratio_to_baseline": round(us / base_us, 3)}
 
     signal = 0.03 * np.sin(math.pi * np.arange(n_offline) * dt)
-    fd = FiniteDifference(dt)  # the same list-of-tuples loop differentiate() runs
+    fd = FiniteDifference(dt)  # the same fromiter loop differentiate() runs
     t0 = time.perf_counter()
-    rows = [fd.step(f) for f in signal.tolist()]
-    np.array(rows)
+    np.fromiter(map(fd.step, signal.tolist()), dtype=np.dtype((float, 2)), count=n_offline)
     base_rate = n_offline / (time.perf_counter() - t0)
     offline = {}
     for key in OFFLINE:

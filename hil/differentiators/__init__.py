@@ -251,14 +251,14 @@ def differentiate(name_or_differentiator: str | Differentiator, signal: Sequence
             f"signal sample {int(bad[0])} is {float(values[bad[0]])!r}: every sample must be finite "
             f"({bad.size} non-finite sample(s))")
     step = diff.step
-    samples = values.tolist()
+    row = np.dtype((float, diff.order + 1))
+    samples = values.tolist()  # plain floats: the step is faster on them than on numpy scalars
     if progress is None:
-        rows = [step(f) for f in samples]
-    else:
-        rows = []
-        chunk = 65536
-        for start in range(0, len(samples), chunk):
-            part = samples[start:start + chunk]
-            rows.extend([step(f) for f in part])
-            progress(len(part))
-    return np.array(rows, dtype=float).reshape(values.size, diff.order + 1)
+        return np.fromiter(map(step, samples), dtype=row, count=len(samples))
+    out = np.empty((len(samples), diff.order + 1))
+    chunk = 65536
+    for start in range(0, len(samples), chunk):
+        part = samples[start:start + chunk]
+        out[start:start + len(part)] = np.fromiter(map(step, part), dtype=row, count=len(part))
+        progress(len(part))
+    return out
