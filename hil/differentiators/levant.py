@@ -109,6 +109,8 @@ class Levant(Differentiator):
         self.C = None if C is None else float(C)
         self.output = output
         self._rates = check_output(output, self.name)
+        n = self.order
+        self._powers = tuple((n - i) / (n - i + 1) for i in range(n))  # of |s_i| at level i
         self.reset()
 
     def reset(self, *initial: float) -> None:
@@ -144,11 +146,11 @@ class Levant(Differentiator):
         n = self.order
         lam = self.lambdas
         dt = self.dt
+        powers = self._powers
         s = z[0] - f
         rates = [0.0] * (n + 1)
         for i in range(n):
-            p = (n - i) / (n - i + 1)
-            v = -lam[i] * _copysign(abs(s) ** p, s) + z[i + 1]
+            v = -lam[i] * _copysign(abs(s) ** powers[i], s) + z[i + 1]
             rates[i] = v
             if i < n - 1:
                 s = z[i + 1] - v
