@@ -1,14 +1,20 @@
 # firmware_ref: the controller as portable C99. Targets:
 #   make lib     static library build/libhilfw.a (double precision)
 #   make shared  build/libhilfw.so and build/libhilfw_f32.so (single precision), for ctypes
-#   make test    unit tests in double and single precision, then again under ASan + UBSan
+#   make test    builds everything (lib, shared, linux: warnings are errors), runs the unit tests
+#                in double and single precision, then again under ASan + UBSan
 #   make linux   build/hilfw-controller, the SocketCAN controller program (linux/)
-#   make bench   build/hilfw-bench, ns per control step
 #   make clean
 # Warnings are errors. -ffp-contract=off: no a*b+c fused into an FMA, so results agree to the
 # last bit with the Python controller (which never fuses); never build with -ffast-math.
 
 CC      ?= cc
+V       ?= 0
+ifeq ($(V),0)
+Q := @
+else
+Q :=
+endif
 OPT     ?= -O2
 WARN    := -std=c99 -pedantic -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes
 FPFLAGS := -ffp-contract=off -fno-fast-math
@@ -25,7 +31,7 @@ LINUX_SRC := $(sort $(wildcard linux/*.c))
 
 obj = $(patsubst src/%.c,$(B)/$(1)/%.o,$(LIB_SRC))
 
-.PHONY: all lib shared test test-plain test-san linux bench clean
+.PHONY: all lib shared test test-plain test-san linux clean
 
 all: lib shared linux
 
@@ -34,54 +40,59 @@ shared: $(B)/libhilfw.so $(B)/libhilfw_f32.so
 
 # Object variants: d = double, f = single, pic = double for the shared library, picf, san.
 $(B)/d/%.o: src/%.c $(LIB_HDR) | $(B)/d
-	$(CC) $(CFLAGS_ALL) -c $< -o $@
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -c $< -o $@
 $(B)/pic/%.o: src/%.c $(LIB_HDR) | $(B)/pic
-	$(CC) $(CFLAGS_ALL) -fPIC -c $< -o $@
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -fPIC -c $< -o $@
 $(B)/picf/%.o: src/%.c $(LIB_HDR) | $(B)/picf
-	$(CC) $(CFLAGS_ALL) -DHILFW_SINGLE_PRECISION -fPIC -c $< -o $@
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -DHILFW_SINGLE_PRECISION -fPIC -c $< -o $@
 $(B)/d $(B)/pic $(B)/picf:
 	mkdir -p $@
 
 $(B)/libhilfw.a: $(call obj,d)
 	rm -f $@
-	ar rcs $@ $^
+	$(Q)ar rcs $@ $^
+	@echo "  AR $@"
 $(B)/libhilfw.so: $(call obj,pic)
-	$(CC) -shared -o $@ $^ $(LDLIBS)
+	$(Q)$(CC) -shared -o $@ $^ $(LDLIBS)
+	@echo "  LD $@"
 $(B)/libhilfw_f32.so: $(call obj,picf)
-	$(CC) -shared -o $@ $^ $(LDLIBS)
+	$(Q)$(CC) -shared -o $@ $^ $(LDLIBS)
+	@echo "  LD $@"
 
 $(B)/test-hilfw: $(TEST_SRC) $(TEST_HDR) $(LIB_SRC) $(LIB_HDR)
 	@mkdir -p $(B)
-	$(CC) $(CFLAGS_ALL) -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
 $(B)/test-hilfw-f32: $(TEST_SRC) $(TEST_HDR) $(LIB_SRC) $(LIB_HDR)
 	@mkdir -p $(B)
-	$(CC) $(CFLAGS_ALL) -DHILFW_SINGLE_PRECISION -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -DHILFW_SINGLE_PRECISION -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
 $(B)/test-hilfw-san: $(TEST_SRC) $(TEST_HDR) $(LIB_SRC) $(LIB_HDR)
 	@mkdir -p $(B)
-	$(CC) $(CFLAGS_ALL) -O1 -g $(SAN) -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -O1 -g $(SAN) -Itests $(TEST_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
 
-test: test-plain test-san
+test: lib shared linux test-plain test-san
 
 test-plain: $(B)/test-hilfw $(B)/test-hilfw-f32
 	@echo "== firmware unit tests, double precision"
-	./$(B)/test-hilfw
+	@./$(B)/test-hilfw
 	@echo "== firmware unit tests, single precision"
-	./$(B)/test-hilfw-f32
+	@./$(B)/test-hilfw-f32
 
 test-san: $(B)/test-hilfw-san
 	@echo "== firmware unit tests, double precision, -fsanitize=address,undefined"
-	ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1 ./$(B)/test-hilfw-san
+	@ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1 ./$(B)/test-hilfw-san
 
 linux: $(B)/hilfw-controller
 
 $(B)/hilfw-controller: $(LINUX_SRC) $(LIB_SRC) $(LIB_HDR) $(wildcard linux/*.h)
 	@mkdir -p $(B)
-	$(CC) $(CFLAGS_ALL) -D_GNU_SOURCE -Ilinux $(LINUX_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
-
-bench: $(B)/hilfw-bench
-$(B)/hilfw-bench: bench/bench_main.c $(LIB_SRC) $(LIB_HDR)
-	@mkdir -p $(B)
-	$(CC) $(CFLAGS_ALL) -D_POSIX_C_SOURCE=199309L bench/bench_main.c $(LIB_SRC) -o $@ $(LDLIBS)
+	@echo "  CC $@"
+	$(Q)$(CC) $(CFLAGS_ALL) -D_GNU_SOURCE -Ilinux $(LINUX_SRC) $(LIB_SRC) -o $@ $(LDLIBS)
 
 clean:
 	rm -rf $(B)

@@ -11,5 +11,6 @@ int main(void)
     printf("hilfw unit tests (%s precision)\n", HILFW_PRECISION_NAME);
     run_e2e_tests();
     run_frames_tests();
+    run_control_tests();
     return hilfw_test_summary();
 }

@@ -4,5 +4,6 @@
 
 void run_e2e_tests(void);
 void run_frames_tests(void);
+void run_control_tests(void);
 
 #endif
