@@ -35,9 +35,10 @@ Names and their gain keywords (all gains >= 0, dt in s):
 ``"rate"`` the rates v_{i-1} = (change of z_{i-1} over the step) / dt, which belong to the middle of
 the step. Defaults: ``"state"`` for the Levant family (st, levant, 2od), ``"rate"`` for n1od/n2od,
 whose z_1 is only v_0 low-passed at K1 (see :mod:`hil.differentiators.dynamic`). ``lead`` is the
-instant of the returned z_0 relative to the sample consumed (dt explicit, 0 implicit); explicit-Euler
-derivative estimates behave as if centred about half a step earlier (see the phase shifts of
-``hil reproduce table1``).
+instant of the returned z_0 relative to the sample consumed (dt explicit, 0 implicit); the
+derivative estimates of explicit Euler behave as if centred half a step away from it (the states
+z_i half a step later, the rates v_i half a step earlier: see the delays ``hil reproduce table1``
+measures).
 Always use what ``step`` returns (or ``estimates``), not internal attributes.
 
 ``C`` uses rule (3) with Levant's recursive-form constants 1.1, 1.5, 2, 3, 5, 8 (lambda_n down to
