@@ -4,9 +4,10 @@ Conventions shared by all experiments:
 
 * Estimates are compared with the analytic derivatives at the instant of the returned state,
   ``t_k + lead`` (explicit Euler: the sample instant after the one consumed), as a user stepping
-  the object in a loop would. Explicit-Euler derivative estimates behave as if centred about half
-  a step earlier, which at dt = 1e-4 on h(t) = cos(0.6 pi t) is |h''| dt / 2 = 1.8e-4 in the first
-  derivative: the paper's 2OD and N2OD values.
+  the object in a loop would. Explicit-Euler derivative estimates behave as if centred half a
+  step away from that instant (states later, rates earlier), which at dt = 1e-4 on
+  h(t) = cos(0.6 pi t) is |h''| dt / 2 = 1.8e-4 in the first derivative: the paper's 2OD and N2OD
+  values.
 * The start-up transient is excluded: only samples with ``t >= transient`` count.
 * Phase shift: over every whole period after the transient, the estimate and the analytic
   derivative are each fitted by least squares with ``a cos(w t) + b sin(w t) + c``; the phase
