@@ -42,7 +42,6 @@ import configparser
 import errno
 import json
 import os
-import shlex
 import shutil
 import socket
 import subprocess
@@ -568,8 +567,3 @@ def _open_error(plan: BusPlan, exc: Exception) -> str:
     elif isinstance(exc, ImportError) or "not installed" in str(exc).lower():
         text += ". The interface's driver or Python package is missing."
     return text
-
-
-def shell_line(argv: Sequence[str]) -> str:
-    """A command line for messages."""
-    return " ".join(shlex.quote(a) for a in argv)

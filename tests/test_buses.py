@@ -20,7 +20,7 @@ from click.testing import CliRunner
 
 from hil import buses
 from hil.errors import UserInputError
-from hil.frames import ACCEPTED, Dispatcher, FrameGuard, load_codecs
+from hil.frames import Dispatcher, FrameGuard, load_codecs
 
 import cli
 
