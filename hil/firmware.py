@@ -153,6 +153,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hilfw_ctl_outputs": (None, [vp, dp]),
         "hilfw_ctl_fault_count": (u32, [vp]),
         "hilfw_ctl_run": (None, [vp, dp, size, dp]),
+        "hilfw_ctl_run_u": (None, [vp, dp, size, dp]),
         "hilfw_sup_init_d": (None, [vp, dp]),
         "hilfw_sup_status": (None, [vp, i64p]),
         "hilfw_sup_arm": (b, [vp, ctypes.c_int64, ctypes.c_int64]),
@@ -564,6 +565,18 @@ class FirmwareController:
         self.lib.hilfw_ctl_run(self._state, ap, a.shape[0], out.ctypes.data_as(_c_double_p))
         self._outputs(self._state, self._out)
         return out
+
+    def run_commands(self, inputs):
+        """Like :meth:`run` but keeps only u (V): the cost of the control step alone."""
+        import numpy as np
+
+        a, ap = _as_c(inputs)
+        if a.ndim != 2 or a.shape[1] != 4:
+            raise ValueError(f"inputs must have shape (N, 4), got {a.shape}")
+        u = np.empty(a.shape[0])
+        self.lib.hilfw_ctl_run_u(self._state, ap, a.shape[0], u.ctypes.data_as(_c_double_p))
+        self._outputs(self._state, self._out)
+        return u
 
     @property
     def fault_count(self) -> int:

@@ -144,6 +144,16 @@ uint32_t hilfw_ctl_fault_count(const hilfw_controller *c)
     return c->fault_count;
 }
 
+void hilfw_ctl_run_u(hilfw_controller *c, const double *in, size_t n, double *u)
+{
+    size_t k;
+    for (k = 0; k < n; ++k) {
+        const double *r = &in[4 * k];
+        u[k] = (double)hilfw_ctl_step(c, (hilfw_real)r[0], (hilfw_real)r[1], (hilfw_real)r[2],
+                                      (hilfw_real)r[3]);
+    }
+}
+
 void hilfw_ctl_run(hilfw_controller *c, const double *in, size_t n, double *out)
 {
     size_t k;

@@ -58,6 +58,9 @@ double hilfw_ctl_step_d(hilfw_controller *c, double t, double y_meas, double p1,
 void hilfw_ctl_outputs(const hilfw_controller *c, double out[HILFW_CTL_N_OUT]);
 uint32_t hilfw_ctl_fault_count(const hilfw_controller *c);
 
+/** n controller steps over rows of 4 (t y p1 p2), only u kept: the cost of the step itself. */
+void hilfw_ctl_run_u(hilfw_controller *c, const double *in, size_t n, double *u);
+
 /** n controller steps over rows of 4 (t y p1 p2): out[k * HILFW_CTL_N_OUT + i]. */
 void hilfw_ctl_run(hilfw_controller *c, const double *in, size_t n, double *out);
 
