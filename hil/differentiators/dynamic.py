@@ -146,14 +146,16 @@ class N1OD(DynamicGains):
     def _apply_policy(self) -> None:
         if self._reset_steps:
             self._countdown -= 1
-            if self._countdown <= 0:
+            if not self._countdown:
                 self._countdown = self._reset_steps
                 self.lambda0, self.lambda1 = self.lambda_init
                 self.n_gain_resets += 1
-        if self.lambda_max is not None:
-            c0, c1 = self.lambda_max
-            self.lambda0 = min(self.lambda0, c0)
-            self.lambda1 = min(self.lambda1, c1)
+        caps = self.lambda_max
+        if caps is not None:
+            if self.lambda0 > caps[0]:
+                self.lambda0 = caps[0]
+            if self.lambda1 > caps[1]:
+                self.lambda1 = caps[1]
 
     def step(self, f: float) -> tuple[float, float]:
         if f - f != 0.0:
@@ -227,15 +229,21 @@ class N2OD(DynamicGains):
     def _apply_policy(self) -> None:
         if self._reset_steps:
             self._countdown -= 1
-            if self._countdown <= 0:
+            if not self._countdown:
                 self._countdown = self._reset_steps
                 self.lambda0, self.lambda1, self.lambda2 = self.lambda_init
                 self.n_gain_resets += 1
-        if self.lambda_max is not None:
-            c0, c1, c2 = self.lambda_max
-            self.lambda0 = min(self.lambda0, c0)
-            self.lambda1 = min(self.lambda1, c1)
-            self.lambda2 = min(max(self.lambda2, -c2), c2)
+        caps = self.lambda_max
+        if caps is not None:
+            if self.lambda0 > caps[0]:
+                self.lambda0 = caps[0]
+            if self.lambda1 > caps[1]:
+                self.lambda1 = caps[1]
+            l2 = self.lambda2
+            if l2 > caps[2]:
+                self.lambda2 = caps[2]
+            elif l2 < -caps[2]:
+                self.lambda2 = -caps[2]
 
     def step(self, f: float) -> tuple[float, float, float]:
         if f - f != 0.0:
