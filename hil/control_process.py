@@ -280,11 +280,23 @@ class ControlNode:
         wall-clock timeout (a stall).
         """
         prs_id = self.prs_guard.frame_id
-        deadline = time.monotonic() + self.options.lockstep_timeout_s
+        start = time.monotonic()
+        deadline = start + self.options.lockstep_timeout_s
+        next_hb = start + self.options.heartbeat_period_s
         recv = self.bus.recv
         while not self.stop_event.is_set():
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            if now >= next_hb:
+                # Simulated time stands still while waiting: keep the heartbeat going in wall
+                # time, so that a bench waiting for it (lockstep start) sees it.
+                self._heartbeat(self.clock.planned_ns, force=True)
+                next_hb = now + self.options.heartbeat_period_s
+            remaining = deadline - now
             if remaining <= 0:
+                if self.bench_heartbeats == 0 and self.cycles == 0 and \
+                        now - start < (self.options.arm_timeout_s or 10.0):
+                    deadline = now + self.options.lockstep_timeout_s
+                    continue  # the bench has not started yet: not a stall
                 self.stalls += 1
                 return 1
             msg = recv(min(remaining, 0.05))

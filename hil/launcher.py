@@ -429,10 +429,11 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         else:
             env = dict(os.environ)
             env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-            procs.append(subprocess.Popen(_node_argv("bench", bench_args), cwd=str(ROOT),
-                                          env=env))
-            procs.append(subprocess.Popen(_node_argv("control", control_args), cwd=str(ROOT),
-                                          env=env))
+            for kind, args in (("bench", bench_args), ("control", control_args)):
+                with open(run_dir / f"{kind}.out", "w") as out:  # the node's own messages
+                    procs.append(subprocess.Popen(_node_argv(kind, args), cwd=str(ROOT),
+                                                  env=env, stdout=out,
+                                                  stderr=subprocess.STDOUT))
         if not hb.event.wait(timeout=20.0):
             dead = [p.returncode for p in procs if p.poll() is not None]
             raise UserInputError(f"the nodes did not both send a heartbeat within 20 s "
@@ -442,20 +443,23 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         if clock == "realtime":
             baseline = _baseline(duration)
         limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
-        _wait_controller(procs, threads, limit, duration, echo)
+        stop_requested = _install_stop_handlers()
+        _wait_controller(procs, threads, limit, duration, echo, stop_requested)
+        if stop_requested.is_set():
+            echo("stop requested (SIGINT/SIGTERM): stopping the controller, then the bench")
+            record["stopped_by_signal"] = True
     finally:
         if plan.single_process:
-            for node in nodes:
+            for node, th in reversed(list(zip(nodes, threads))):  # controller first
                 node.stop_event.set()
-            for th in threads:
                 th.join(timeout=10)
             for b in bus_pair if nodes else ():
                 b.shutdown()
         else:
-            for p in procs:
+            # The controller first (its last command is 0 V), then the bench.
+            for p in reversed(procs):
                 if p.poll() is None:
                     p.send_signal(signal.SIGTERM)
-            for p in procs:
                 try:
                     p.wait(timeout=15)
                 except subprocess.TimeoutExpired:
@@ -482,7 +486,19 @@ def _raise_udp_buffer(bus) -> None:
             pass
 
 
-def _wait_controller(procs, threads, limit: float, duration: float, echo) -> None:
+def _install_stop_handlers() -> threading.Event:
+    """SIGINT/SIGTERM end the run early but cleanly (only from the main thread)."""
+    event = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        def handler(signum, frame):
+            event.set()
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+    return event
+
+
+def _wait_controller(procs, threads, limit: float, duration: float, echo,
+                     stop_requested: threading.Event) -> None:
     """Wait for the controller to finish its run (it stops itself), with a progress bar."""
     import click
 
@@ -492,7 +508,7 @@ def _wait_controller(procs, threads, limit: float, duration: float, echo) -> Non
     with click.progressbar(length=int(duration * 10), label="running", file=sys.stderr) as bar:
         t0 = time.monotonic()
         shown = 0
-        while controller_alive():
+        while controller_alive() and not stop_requested.is_set():
             if time.monotonic() > deadline:
                 echo("the controller did not stop in time: stopping it")
                 break
@@ -575,6 +591,10 @@ def _summarize_run(run_dir: Path, record: dict, scenario, controller, baseline_p
         summary["errors"] = {"error": str(exc)}
     summary["baseline"] = _baseline_result(baseline_proc)
     summary["exit_codes"] = [p.returncode for p in procs]
+    for kind, p in zip(("bench", "control"), procs):
+        if p.returncode not in (0, None):
+            text = (run_dir / f"{kind}.out").read_text(errors="replace")[-2000:]
+            summary[kind]["process_output"] = text
     files = {"frames": str(log_path), "jitter": str(run_dir / "jitter.npy"),
              "signals": str(run_dir / "control.npy"), "bench_truth": str(run_dir / "bench.npy")}
     if csv and (run_dir / "jitter.npy").exists():

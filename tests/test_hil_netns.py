@@ -1,0 +1,111 @@
+"""Two processes over python-can's udp_multicast, inside a private network namespace.
+
+`hil run` re-executes itself in a fresh namespace (loopback only, multicast routed to lo) and
+starts the bench and the controller as two OS processes. Needs root; skipped otherwise, unless
+HIL_REQUIRE_NETNS=1, which turns the skip into a failure.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from hil.buses import netns_available
+from hil.frames import load_codecs
+from hil.rt import jitter
+from hil.rt.mapped import load_records
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+_ok, _why = netns_available()
+if not _ok:
+    if os.environ.get("HIL_REQUIRE_NETNS") == "1":
+        raise RuntimeError(f"HIL_REQUIRE_NETNS=1 but no private network namespace: {_why}")
+    pytest.skip(f"no private network namespace: {_why}", allow_module_level=True)
+
+CODECS = load_codecs()
+HIL = [sys.executable, "-m", "cli"]
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _env():
+    env = dict(os.environ)
+    env.pop("HIL_NETNS", None)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _valve_commands(log_path):
+    """Decoded ValveCommand frames of a candump log, in order (read with python-can)."""
+    codec = CODECS.valve_command
+    out = []
+    for msg in can.LogReader(str(log_path)):
+        if msg.arbitration_id == codec.frame_id and len(msg.data) == 8:
+            out.append(codec.unpack(bytes(msg.data)))
+    return out
+
+
+def test_lockstep_run_between_two_processes(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(HIL + ["run", "--clock", "lockstep", "--duration", "1.5", "--out",
+                                 str(out), "--json"], capture_output=True, text=True,
+                          timeout=240, cwd=ROOT, env=_env())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["run"]["bus"]["interface"] == "udp_multicast"
+    control, bench = summary["control"], summary["bench"]
+    assert control["state"] == "STOPPED" and control["lockstep_stalls"] == 0
+    assert sum(control["rejects_by_reason"].values()) == 0
+    assert bench["valve_command_frames"]["accepted"] == control["commands_sent"]
+    assert summary["errors"]["max_position_error_m"] < 0.2e-3
+    assert summary["errors"]["matched_fraction"] == 1.0
+    # The frame log (candump format, python-can's writer) holds every command, decodable.
+    commands = _valve_commands(out / "frames.log")
+    assert len(commands) == control["commands_sent"]
+    voltage, enable, _echo, _counter = commands[-1]
+    assert voltage == 0.0 and enable == 0
+    # Commands in RUN were computed from the encoder frame of the same step (lockstep).
+    sig = load_records(out / "control.npy")
+    truth = load_records(out / "bench.npy")
+    run = sig[sig["state"] == 1]
+    assert np.array_equal(run["encoder_counter"][:200], truth["encoder_counter"][
+        int(run["cycle"][0]):int(run["cycle"][0]) + 200])
+    assert (out / "summary.png").stat().st_size > 10_000
+
+
+def test_sigterm_mid_run_leaves_complete_logs_and_zero_volts(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=_env())
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "control.npy").exists():
+            time.sleep(0.1)
+        assert (out / "control.npy").exists(), "the controller did not start"
+        time.sleep(2.0)  # mid-run
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr[-3000:]
+    summary = json.loads(stdout)
+    control = summary["control"]
+    assert summary["run"].get("stopped_by_signal") is True
+    assert control["state"] == "STOPPED"
+    assert control["last_command_v"] == 0.0 and control["last_enable"] == 0
+    # Complete logs: one jitter record and one signal record per cycle, all valid.
+    assert len(jitter.load(out / "jitter.npy")) == control["cycles"]
+    assert len(load_records(out / "control.npy")) == control["cycles"]
+    assert control["cycles"] > 500
+    # On the wire, the last valve command is 0 V with Enable = 0.
+    voltage, enable, _echo, _counter = _valve_commands(out / "frames.log")[-1]
+    assert voltage == 0.0 and enable == 0
+    assert summary["bench"]["last_command_v"] == 0.0 and summary["bench"]["last_enable"] == 0
