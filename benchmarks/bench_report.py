@@ -10,7 +10,7 @@ valid E2E counters and CRCs; 2 million frames, about 11 minutes of a HIL run; 20
   bit stuffing and bus load). The ratio is baseline time / our time (> 1: faster).
 
 Each is timed ``repeats`` times and the best is kept (the machine is shared: the best time is
-the least disturbed). The python-can pass is run once in the full size (it takes ~10 s).
+the least disturbed); python-can's pass twice (it takes ~10 s in the full size).
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def run(quick: bool = False) -> dict:
         def report():
             build_report(path, specs, use_jitter_log=False)
 
-        t_pycan = _best(python_can, 1 if not quick else 2)
+        t_pycan = _best(python_can, 2)
         t_parse = _best(parse, 3)
         t_report = _best(report, 3)
     return {

@@ -22,7 +22,14 @@ def lockstep_run(tmp_path_factory):
                            "--duration", "1", "--out", str(out), "--json"],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return out, json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    if any(summary.get("exit_codes", [])):  # the run itself failed: say why, not the report
+        tails = {name: (out / name).read_text()[-1500:] for name in ("bench.out", "control.out")
+                 if (out / name).exists()}
+        pytest.fail(f"hil run: a process failed, exit codes {summary['exit_codes']}: "
+                    f"{summary['bench'].get('error')!r} {summary['control'].get('error')!r} "
+                    f"{tails}")
+    return out, summary
 
 
 @pytest.mark.slow

@@ -212,3 +212,36 @@ def test_mixed_templates_two_channels_and_extended(tmp_path):
                           slow.can_id[slow.flags & FLAG_ERROR == 0])
     assert (fast.flags[2::3] & FLAG_ERROR).all() and (slow.flags[2::3] & FLAG_ERROR).all()
     assert fast.dlc[1::3].tolist() == [2] * 400
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_JUNK = st.text(alphabet=st.characters(min_codepoint=32, max_codepoint=126,
+                                       blacklist_characters="#"), min_size=1, max_size=60
+                ).filter(lambda s: s.strip() != "")
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.one_of(st.tuples(st.just("frame"), st.integers(0, 0x7FF),
+                                    st.binary(min_size=0, max_size=8)),
+                          st.tuples(st.just("junk"), _JUNK, st.just(b""))),
+                min_size=1, max_size=150))
+def test_fuzz_frames_and_junk_are_told_apart(tmp_path_factory, items):
+    lines, expected = [], []
+    for k, (kind, a, b) in enumerate(items):
+        if kind == "frame":
+            lines.append(f"({T0 + k * 1e-3:.6f}) vcan0 {a:03X}#{b.hex().upper()}")
+            expected.append((k + 1, a, b))
+        else:
+            lines.append(a)
+    path = tmp_path_factory.mktemp("fuzz") / "f.log"
+    path.write_text("\n".join(lines) + "\n")
+    log = read_log(path)
+    junk = sum(1 for kind, _, _ in items if kind == "junk")
+    assert len(log) == len(expected)
+    assert log.issue_counts.get("not_a_frame", 0) == junk
+    assert log.position.tolist() == [e[0] for e in expected]
+    assert log.can_id.tolist() == [e[1] for e in expected]
+    assert [bytes(log.data[i, :len(e[2])]) for i, e in enumerate(expected)] == \
+        [e[2] for e in expected]
+    assert log.dlc.tolist() == [len(e[2]) for e in expected]
