@@ -317,20 +317,27 @@ class FaultInjector:
         self._names = [f.describe() for f in self.faults]
         self._index = {id(f): i for i, f in enumerate(self.faults)}
         self._hits = [0] * len(self.faults)
+        # Windows in whole steps [k0, k1): float times like 0.8 + 0.4 must not decide an edge.
+        self._window = {id(f): (int(round(f.start_s / period_s)),
+                                int(round(f.end_s / period_s)) if math.isfinite(f.end_s)
+                                else 1 << 62) for f in self.faults}
+        self.k = 0
         self.active = False
 
     def begin_step(self, t: float) -> None:
         """Set the bench time (s) of the step being served."""
         self.t = t
+        self.k = int(round(t / self.period_s))
         active = False
         for f in self.faults:
-            if f.start_s <= t < f.end_s:
+            if self._in(f):
                 active = True
                 break
         self.active = active
 
     def _in(self, f: Fault) -> bool:
-        return f.start_s <= self.t < f.end_s
+        k0, k1 = self._window[id(f)]
+        return k0 <= self.k < k1
 
     def tx_plan(self, frame: str) -> TX:
         """What to do with the next ``frame`` (a reused :class:`TX`: read it at once)."""
@@ -341,7 +348,7 @@ class FaultInjector:
             return plan
         seen = self._frame_seen[frame]
         for i, f in enumerate(faults):
-            if not (f.start_s <= self.t < f.end_s):
+            if not self._in(f):
                 continue
             n = seen[i]
             seen[i] = n + 1
@@ -365,7 +372,7 @@ class FaultInjector:
         if self._freeze:
             frozen = False
             for f in self._freeze:
-                if f.start_s <= self.t < f.end_s:
+                if self._in(f):
                     frozen = True
             if frozen:
                 if self._frozen_position != self._frozen_position:  # NaN: first frozen step
@@ -374,14 +381,14 @@ class FaultInjector:
             else:
                 self._frozen_position = math.nan
         for f, rng in self._noise:
-            if f.signal == "position" and f.start_s <= self.t < f.end_s:
+            if f.signal == "position" and self._in(f):
                 y += f.std * rng.standard_normal()
         return y
 
     def pressures(self, p1: float, p2: float) -> tuple[float, float]:
         """Measured pressures (Pa) with active noise faults."""
         for f, rng in self._noise:
-            if f.signal != "position" and f.start_s <= self.t < f.end_s:
+            if f.signal != "position" and self._in(f):
                 if f.signal in ("p1", "pressures"):
                     p1 += f.std * rng.standard_normal()
                 if f.signal in ("p2", "pressures"):
@@ -392,14 +399,14 @@ class FaultInjector:
         """Sum of active load steps (N)."""
         force = 0.0
         for f in self._loads:
-            if f.start_s <= self.t < f.end_s:
+            if self._in(f):
                 force += f.force_n
         return force
 
     def bench_fault_code(self) -> int:
         """Fault code of an active ``bench_fault`` (0 if none)."""
         for f in self._bench_faults:
-            if f.start_s <= self.t < f.end_s:
+            if self._in(f):
                 return f.code
         return 0
 

@@ -94,11 +94,11 @@ def test_lockstep_closed_loop_equals_the_simulation(tmp_path):
 
 
 def test_rejected_frames_are_counted_by_reason(tmp_path):
-    faults = ["corrupt,frame=EncoderPosition,mode=bitflip,start_s=0.2,duration_s=0.0095",
-              "corrupt,frame=EncoderPosition,mode=stale,start_s=0.4,duration_s=0.0015",
-              "duplicate,frame=ChamberPressures,start_s=0.6,duration_s=0.0045",
-              "corrupt,frame=EncoderPosition,mode=length,start_s=0.8,duration_s=0.0025",
-              "corrupt,frame=EncoderPosition,mode=wrong_id,start_s=1.0,duration_s=0.0035"]
+    faults = ["corrupt,frame=EncoderPosition,mode=bitflip,start_s=0.2,duration_s=0.010",
+              "corrupt,frame=EncoderPosition,mode=stale,start_s=0.4,duration_s=0.002",
+              "duplicate,frame=ChamberPressures,start_s=0.6,duration_s=0.005",
+              "corrupt,frame=EncoderPosition,mode=length,start_s=0.8,duration_s=0.003",
+              "corrupt,frame=EncoderPosition,mode=wrong_id,start_s=1.0,duration_s=0.004"]
     summary, bench, control, truth, _ = run_lockstep(tmp_path, 1.5, faults,
                                                      encoder_timeout_s=0.02)
     frames = summary["frames"]
