@@ -85,7 +85,10 @@ def test_report_recovers_known_truth(tmp_path, specs, run, suffix, writer):
     longest = enc["gaps"]["longest"][0]
     first, count = truth.encoder_gaps[1]
     assert longest["missing"] == count
-    assert longest["t_rel_s"] == pytest.approx(first * 1e-3 - 1e-3, abs=1e-4)  # 20 us jitter
+    # from the last frame before the dropped ones to the first after them (20 us jitter)
+    assert longest["start_t_rel_s"] == pytest.approx((first - 1) * 1e-3, abs=1e-4)
+    assert longest["t_rel_s"] == pytest.approx((first + count) * 1e-3, abs=1e-4)
+    assert longest["length_s"] == pytest.approx((count + 1) * 1e-3, abs=2e-4)
     # each repeat comes 0.3 periods after its original: a 2-frame burst
     assert enc["bursts"]["count"] == 2 and enc["bursts"]["frames"] == 4
 

@@ -166,6 +166,8 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
     dt = np.diff(tt)
     if spec is not None and spec.period:
         period, source = spec.period, "dbc"
+    elif spec is not None and spec.event:
+        period, source = None, "event"  # no schedule: intervals only, no jitter or gaps
     elif len(dt) >= 2:
         period, source = float(np.median(dt)), "detected"
     else:
@@ -195,7 +197,9 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
         order = _top(dt[gap], opts.worst)
         out["gaps"] = {"threshold_s": opts.gap_periods * period, "count": int(len(gap)),
                        "missing_frames": int(missing.sum()),
-                       "longest": [dict(where(int(ti[gap[k]])), length_s=float(dt[gap[k]]),
+                       # where: the frame that ends the gap; start_t_rel_s: the one before it
+                       "longest": [dict(where(int(ti[gap[k] + 1])), length_s=float(dt[gap[k]]),
+                                        start_t_rel_s=float(tt[gap[k]] - where.t0),
                                         missing=int(missing[k])) for k in order.tolist()],
                        "total_time_s": float(dt[gap].sum())}
         short = dt < opts.burst_fraction * period

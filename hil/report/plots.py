@@ -88,14 +88,12 @@ def write_plots(report: FileReport, folder: str | Path) -> list[Path]:
             for ax, key in zip(axes[:, 0], with_data):
                 s = series[key]
                 t, y = _decimate(s["t"] - t0, s["interval"] * 1e6)
+                y = np.maximum(y, 0.1)  # log axis: equal timestamps show at 0.1 us
                 ax.plot(t, y, ".", ms=1.5, color="tab:blue", rasterized=True)
-                top = float(y.max()) * 1.1 if len(y) else 1.0
                 if s["period"]:
                     ax.axhline(s["period"] * 1e6, color="tab:red", lw=0.8)
-                    top = max(top, 1.5 * s["period"] * 1e6)
-                ax.set_ylim(0, top)
-                ax.ticklabel_format(axis="y", useOffset=False, style="plain")
-                ax.set_ylabel("us")
+                ax.set_yscale("log")
+                ax.set_ylabel("us (log)")
                 ax.set_title(f"{key} {names[key]}", fontsize=9, loc="left")
                 ax.grid(True, alpha=0.3)
             axes[-1, 0].set_xlabel("time from the first frame (s)")

@@ -157,7 +157,8 @@ def _render_bus(b: dict, unit: str) -> list[str]:
         c = e.get("counters", {})
         rows.append([e["id"], e["name"] or "?", str(e["count"]),
                      (_us(e["nominal_period_s"]) + (" dbc" if e["period_source"] == "dbc"
-                                                   else " det")) if e["nominal_period_s"] else "-",
+                                                   else " det")) if e["nominal_period_s"] else
+                     ("event" if e["period_source"] == "event" else "-"),
                      _us(e["interval_s"]["mean"]), _us(e["interval_s"]["std"]),
                      _us(e["interval_s"]["p99.9"]), _us(e["interval_s"]["max"]),
                      _us(e.get("jitter_s", {}).get("rms")),
@@ -170,6 +171,9 @@ def _render_bus(b: dict, unit: str) -> list[str]:
                    "gaps", "bursts", "skipped", "repeated", "corrupt"], rows)
     out.append("  (times in us; period 'dbc' = GenMsgCycleTime, 'det' = detected median; "
                "skipped/repeated from alive counters)")
+    worst = _worst_moments(b, unit)
+    if worst:
+        out += ["", "  Worst moments:"] + ["    " + w for w in worst]
     for e in b["ids"]:
         out += _render_id(e, unit)
     lat = b["latency"]
@@ -211,6 +215,34 @@ def _render_bus(b: dict, unit: str) -> list[str]:
     if load["exact_is_approximate_for_fd"]:
         out.append("    (CAN FD frames: exact stuffing not computed, their no-stuffing length used)")
     return out
+
+
+def _worst_moments(b: dict, unit: str, limit: int = 8) -> list[str]:
+    """The few moments to look at first, across IDs, by how many periods they cost."""
+    found = []  # (severity, text)
+    for e in b["ids"]:
+        period = e["nominal_period_s"]
+        for g in e.get("gaps", {}).get("longest", [])[:3]:
+            found.append((g["length_s"] / period,
+                          f"{e['id']} {e['name'] or ''}: gap of {g['length_s'] * 1e3:.3f} ms "
+                          f"(~{g['missing']} frames) ending at {_at(g, unit)}"))
+        for w in e.get("counters", {}).get("worst_skips", [])[:3]:
+            found.append((w["skipped"], f"{e['id']} {e['name'] or ''}: {w['skipped']} alive "
+                                        f"counters skipped at {_at(w, unit)}"))
+        for w in e["corrupted"]["first"][:1]:
+            found.append((1.0, f"{e['id']} {e['name'] or ''}: first corrupted frame at "
+                               f"{_at(w, unit)}"))
+    lat = b.get("latency")
+    if lat:
+        src = lat["echo"] if lat["primary"] == "echo" else lat["next"]
+        cmd = next((e for e in b["ids"] if e["id"] == lat["response"]), None)
+        period = (cmd or {}).get("nominal_period_s") or 1e-3
+        for w in src["worst"][:3]:
+            found.append((w["latency_s"] / period, f"latency {lat['stimulus']} -> "
+                                                   f"{lat['response']} {_us(w['latency_s'])} us "
+                                                   f"for the frame at {_at(w, unit)}"))
+    found.sort(key=lambda f: -f[0])
+    return [text for _, text in found[:limit]]
 
 
 def _render_id(e: dict, unit: str) -> list[str]:

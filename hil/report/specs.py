@@ -22,6 +22,7 @@ class FrameSpec:
         e2e: the frame carries the alive counter (byte 6) and CRC-8 (byte 7) of :mod:`hil.e2e`
             (it has 8-bit signals ``AliveCounter`` at bit 48 and ``CRC`` at bit 56).
         echo_byte: byte index of an ``EncoderCounterEcho`` signal (8 bits, byte aligned), or None.
+        event: the DBC says ``GenMsgSendType`` Event: the frame has no period to keep.
     """
 
     frame_id: int
@@ -31,6 +32,7 @@ class FrameSpec:
     period: float | None
     e2e: bool
     echo_byte: int | None
+    event: bool = False
 
 
 def load_specs(path: str | Path) -> dict[tuple[int, bool], FrameSpec]:
@@ -62,5 +64,6 @@ def load_specs(path: str | Path) -> dict[tuple[int, bool], FrameSpec]:
         cyclic = (m.send_type or "Cyclic") == "Cyclic"
         period = m.cycle_time / 1000.0 if (m.cycle_time and cyclic) else None
         specs[(m.frame_id, bool(m.is_extended_frame))] = FrameSpec(
-            m.frame_id, bool(m.is_extended_frame), m.name, m.length, period, e2e, echo_byte)
+            m.frame_id, bool(m.is_extended_frame), m.name, m.length, period, e2e, echo_byte,
+            event=not cyclic)
     return specs
