@@ -118,3 +118,15 @@ def test_load_windows_by_hand():
     w = load_windows(t2, np.full(len(t2), 100), 1e6, 0.0105)
     assert w["peak"] == pytest.approx(20 * 100 / 1e6 / 0.0105)
     assert w["peak_time"] == pytest.approx(0.2)
+
+
+def test_all_eight_byte_frames_fast_path_matches_bit_by_bit():
+    # the usual HIL log (11-bit IDs, 8 data bytes only) takes a two-bytes-per-step path
+    rng = np.random.default_rng(11)
+    n = 400
+    ids = rng.integers(0, 0x800, n).astype(np.uint32)
+    data = rng.integers(0, 256, (n, 8)).astype(np.uint8)
+    data[:50] = 0x00  # long runs: many stuff bits
+    data[50:100] = 0xFF
+    exact = frame_bits(ids, np.zeros(n, np.uint8), np.full(n, 8, np.uint8), data)["exact"]
+    assert exact.tolist() == [exact_bits_reference(int(i), bytes(d)) for i, d in zip(ids, data)]

@@ -186,3 +186,19 @@ def test_backwards_timestamps_are_reported_and_sorted(tmp_path, specs):
     enc = _by_id(bus, "0x030")
     assert enc["counters"]["skipped"] == 0 and enc["counters"]["repeated"] == 0
     _check_stats(bus["latency"]["echo"], truth.latencies)
+
+
+def test_vectorised_crc_check_matches_e2e():
+    from hil.e2e import crc_ok, seal
+    from hil.report.analysis import crc_ok_vector
+
+    rng = np.random.default_rng(2)
+    ids = rng.integers(0, 0x800, 500).astype(np.uint32)
+    data = rng.integers(0, 256, (500, 8)).astype(np.uint8)
+    for k in range(0, 500, 2):  # half of them sealed properly
+        buf = bytearray(data[k])
+        seal(int(ids[k]), buf, int(data[k, 6]))
+        data[k] = list(buf)
+    got = crc_ok_vector(ids, data)
+    assert got.tolist() == [crc_ok(int(i), bytes(d)) for i, d in zip(ids, data)]
+    assert got[0::2].all()

@@ -73,12 +73,23 @@ class BusAnalysis:
     series: dict = field(default_factory=dict)
 
 
+def _crc8_two_byte_table() -> np.ndarray:
+    """CRC-8 register after 16 more bits: ``T16[(crc << 8) ^ word]`` (word big-endian)."""
+    word = np.arange(1 << 16)
+    return _CRC_TABLE[_CRC_TABLE[word >> 8] ^ (word & 0xFF)]
+
+
+_CRC_TABLE16 = _crc8_two_byte_table()
+
+
 def crc_ok_vector(can_id: np.ndarray, data: np.ndarray) -> np.ndarray:
     """Vectorised :func:`hil.e2e.crc_ok` for (N,) IDs and (N, 8) data."""
     crc = _CRC_TABLE[0xFF ^ (can_id & 0xFF).astype(np.uint8)]
-    crc = _CRC_TABLE[crc ^ ((can_id >> 8) & 0xFF).astype(np.uint8)]
-    for i in range(7):
-        crc = _CRC_TABLE[crc ^ data[:, i]]
+    crc = _CRC_TABLE[crc ^ ((can_id >> 8) & 0xFF).astype(np.uint8)].astype(np.uint16)
+    words = np.ascontiguousarray(data).view(">u2").astype(np.uint16)
+    for j in range(3):  # bytes 0..5, two at a time
+        crc = _CRC_TABLE16.take((crc << 8) ^ words[:, j]).astype(np.uint16)
+    crc = _CRC_TABLE[crc ^ data[:, 6]]
     return (crc ^ CRC_XOR_OUT) == data[:, 7]
 
 
@@ -122,11 +133,12 @@ class _Where:
 
 def _counter_analysis(counters: np.ndarray, dt: np.ndarray, period: float | None, where,
                       idx: np.ndarray, worst: int) -> dict:
-    step = (counters[1:].astype(np.int64) - counters[:-1]) % 256
+    step = (counters[1:] - counters[:-1]).astype(np.int64)  # uint8 arithmetic wraps mod 256
+    wraps = np.zeros(len(step), dtype=np.int64)
     if period:
-        wraps = np.maximum(0, np.round((dt / period - step) / 256.0)).astype(np.int64)
-    else:
-        wraps = np.zeros(len(step), dtype=np.int64)
+        long = np.flatnonzero(dt > 128 * period)  # only there can a whole wrap hide
+        if len(long):
+            wraps[long] = np.maximum(0, np.round((dt[long] / period - step[long]) / 256.0))
     repeated = (step == 0) & (wraps == 0)
     skipped = np.where(step > 1, step - 1, 0) + 256 * wraps
     skipped = np.where(repeated, 0, np.where(step == 0, 256 * wraps - 1, skipped))
@@ -164,12 +176,14 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
     log_arrays.setdefault("trusted", {})[key] = ti
     tt = t[trusted]
     dt = np.diff(tt)
+    stats = interval_stats(dt)
+    median = stats["p50"] if len(dt) >= 2 else None  # np.percentile(50) is np.median
     if spec is not None and spec.period:
         period, source = spec.period, "dbc"
     elif spec is not None and spec.event:
         period, source = None, "event"  # no schedule: intervals only, no jitter or gaps
     elif len(dt) >= 2:
-        period, source = float(np.median(dt)), "detected"
+        period, source = median, "detected"
     else:
         period, source = None, None
     out = {
@@ -182,8 +196,8 @@ def _id_analysis(key, spec: FrameSpec | None, idx: np.ndarray, log_arrays: dict,
                       "first": [where(int(k)) for k in idx[~trusted][:opts.worst].tolist()]},
         "first": where(int(idx[0])), "last": where(int(idx[-1])),
         "nominal_period_s": period, "period_source": source,
-        "detected_period_s": float(np.median(dt)) if len(dt) >= 2 else None,
-        "interval_s": interval_stats(dt),
+        "detected_period_s": median,
+        "interval_s": stats,
     }
     series_id = {"t": tt[1:], "interval": dt, "period": period}
     if period and len(dt):
@@ -392,8 +406,9 @@ def _analyse_channel(log: FrameLog, arrays: dict, channel: str, specs: dict,
     bits = frame_bits(arrays["can_id"], flags, arrays["dlc"], arrays["data"])
     load = {"bitrate": opts.bitrate, "window_s": opts.window}
     window_end = np.searchsorted(t, t + opts.window, side="left")
+    bin_index = ((t - t[0]) / opts.window).astype(np.int64)
     for kind in ("exact", "nominal", "worst"):
-        w = load_windows(t, bits[kind], opts.bitrate, opts.window, window_end)
+        w = load_windows(t, bits[kind], opts.bitrate, opts.window, window_end, bin_index)
         load[kind] = {"mean": w["mean"], "peak": w["peak"],
                       "peak_window": where(int(np.searchsorted(t, w["peak_time"])))
                       if w["peak_time"] is not None else None,

@@ -103,6 +103,33 @@ assert _STUFF8_COUNT.max() <= 3
 _STUFF8_PACKED = ((_STUFF8_NEXT.astype(np.uint16) << 2) | _STUFF8_COUNT).astype(np.uint16).ravel()
 
 
+def _two_byte_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Tables that take 16 bits (two data bytes, big-endian) per step.
+
+    CRC: the 15-bit register after 16 more bits is ``T[(crc << 1) ^ word]`` (for a register
+    narrower than the chunk, the register's bits are XORed into the chunk's top bits).
+    Stuffing: index ``state << 16 | word`` -> next state << 3 | stuff bits (at most 4 in 16 bits).
+    """
+    crc = np.arange(1 << 16, dtype=np.uint32)
+    for _ in range(16):
+        top = (crc >> 15) & 1
+        crc = ((crc << 1) & 0xFFFF) ^ np.where(top == 1, CRC15_POLY << 1, 0)
+    crc16 = (crc >> 1).astype(np.uint16)  # 15-bit result lives in the top of a 16-bit shifter
+    hi = np.arange(256)[:, None]
+    lo = np.arange(256)[None, :]
+    packed = np.zeros((_N_STATES, 256, 256), dtype=np.uint16)
+    for state in range(_N_STATES):
+        s1 = _STUFF8_NEXT[state, hi]
+        c1 = _STUFF8_COUNT[state, hi]
+        s2 = _STUFF8_NEXT[s1, lo]
+        c2 = _STUFF8_COUNT[s1, lo]
+        packed[state] = (s2.astype(np.uint16) << 3) | (c1 + c2)
+    return crc16, packed.ravel()
+
+
+CRC15_TABLE16, _STUFF16_PACKED = _two_byte_tables()
+
+
 def _header_bits(can_id: int, extended: bool, remote: bool, dlc_code: int) -> list[int]:
     """Bits from SOF to the end of the DLC field (before any stuffing)."""
     def field(value: int, width: int) -> list[int]:
@@ -222,18 +249,16 @@ def _exact_classic(can_id, extended, remote, dlc, data) -> np.ndarray:
     stuffed = stuffed0[inverse].astype(np.int32)
     payload = np.where(remote, 0, dlc)
     all_full = bool((payload == 8).all())  # the usual case: no masking needed
-    if all_full:
-        state = state.astype(np.uint16)
+    if all_full:  # two bytes per table step
+        words = np.ascontiguousarray(data).view(">u2").astype(np.uint16)
+        state = state.astype(np.uint32)
         stuffed = stuffed.astype(np.uint16)
-        for j in range(8):
-            byte = data[:, j]
-            new_crc = ((crc >> 7) ^ byte) & 0xFF
-            crc <<= 8
-            crc &= 0x7FFF
-            crc ^= CRC15_TABLE.take(new_crc)
-            packed = _STUFF8_PACKED.take((state << 8) | byte)
-            stuffed += packed & 3
-            state = packed >> 2
+        for j in range(4):
+            word = words[:, j]
+            crc = CRC15_TABLE16.take((crc << 1) ^ word)
+            packed = _STUFF16_PACKED.take((state << 16) | word)
+            stuffed += packed & 7
+            state = (packed >> 3).astype(np.uint32)
         state = state.astype(np.uint8)
         stuffed = stuffed.astype(np.int32)
     for j in range(0 if not all_full else 8, 8):
@@ -255,7 +280,8 @@ def _exact_classic(can_id, extended, remote, dlc, data) -> np.ndarray:
 
 
 def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
-                 window: float = 0.010, window_end: np.ndarray | None = None) -> dict:
+                 window: float = 0.010, window_end: np.ndarray | None = None,
+                 bin_index: np.ndarray | None = None) -> dict:
     """Bus load over time from frame timestamps and lengths.
 
     Args:
@@ -264,6 +290,7 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
         bitrate: bus bit rate, bit/s.
         window: window length, s.
         window_end: optional ``searchsorted(timestamps, timestamps + window)`` (to share it).
+        bin_index: optional ``((timestamps - timestamps[0]) / window).astype(int64)`` (same).
 
     Returns:
         dict with ``mean`` (whole log), ``peak`` (largest load in any window of ``window`` s,
@@ -287,7 +314,7 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
     peak = float(in_window[best]) / bitrate / window
     t0 = float(timestamps[0])
     nbins = max(1, int(np.floor(duration / window)))  # whole windows only: no partial last bin
-    which = ((timestamps - t0) / window).astype(np.int64)
+    which = bin_index if bin_index is not None else ((timestamps - t0) / window).astype(np.int64)
     per_bin = np.bincount(which, weights=bits, minlength=nbins)[:nbins]
     starts = t0 + window * np.arange(nbins)
     return {"mean": mean, "peak": peak, "peak_time": float(timestamps[best]),
