@@ -375,24 +375,42 @@ class ControlNode:
             self.first_arm_ns = now_ns
         self.arm_notes.append({"t": now_ns * 1e-9, "note": reason})
 
-    def _phase_lock(self) -> None:
-        """Realtime: start the clock ``phase_s`` after an encoder frame arrives.
+    def _phase_lock(self, samples: int = 40) -> int | None:
+        """Realtime: a tick-0 time ``phase_s`` after the bench's early encoder-frame arrivals.
 
-        Both nodes run free on 1 ms clocks; starting just after the bench's frames keeps the
-        sample age near ``phase_s`` instead of up to a whole period (the CAN equivalent of a
-        SYNC-driven loop). On one machine the two clocks do not drift; against a physical bench
-        the phase slides slowly with the oscillators' difference.
+        Both nodes run free on 1 ms clocks. The arrival times of ``samples`` encoder frames,
+        taken modulo the period, give the bench's phase; its 10th percentile (the early side of
+        the bench's own wake-up jitter) plus ``phase_s`` is where the controller's ticks go, and
+        the bounded wait for fresh frames covers the later arrivals. This keeps the sample age
+        near ``phase_s`` instead of up to a period (the CAN equivalent of a SYNC-driven loop).
+        On one machine the two clocks do not drift; against a physical bench the phase slides
+        slowly with the oscillators' difference.
+
+        Returns:
+            tick-0 time (``time.monotonic_ns``), or None if no frames came.
         """
+        period = self.clock.period_ns
         deadline = time.monotonic() + (self.options.arm_timeout_s or 10.0)
-        while not self.stop_event.is_set() and time.monotonic() < deadline:
+        arrivals: list[int] = []
+        while not self.stop_event.is_set() and time.monotonic() < deadline \
+                and len(arrivals) < samples:
             msg = self.bus.recv(0.05)
             if msg is None:
                 continue
-            self._handle(msg, time.monotonic_ns())
-            # Only a frame that just arrived gives the phase (older ones were queued).
+            now = time.monotonic_ns()
+            self._handle(msg, now)
+            # Only frames that just arrived give the phase (older ones were queued).
             if self._enc_new and time.time() - msg.timestamp < 0.2e-3:
-                time.sleep(self.options.phase_s)
-                return
+                arrivals.append(now)
+            self._enc_new = False
+        if not arrivals:
+            return None
+        ref = arrivals[0]
+        offsets = sorted(((a - ref + period // 2) % period) - period // 2 for a in arrivals)
+        early = offsets[len(offsets) // 10]
+        t0 = ref + early + int(self.options.phase_s * 1e9)
+        now = time.monotonic_ns()
+        return t0 + ((now - t0) // period) * period  # the latest grid point not in the future
 
     def _plausible(self, y: float, p1: float, p2: float) -> bool:
         c = self.supervisor.config
@@ -451,9 +469,8 @@ class ControlNode:
         arm_timeout_ns = int(opts.arm_timeout_s * 1e9) if opts.arm_timeout_s else None
         hb_timeout_ns = (int(opts.bench_heartbeat_timeout_s * 1e9)
                          if opts.bench_heartbeat_timeout_s else None)
-        if not lockstep and opts.phase_s is not None:
-            self._phase_lock()
-        t0 = clock.start()
+        t0_grid = self._phase_lock() if not lockstep and opts.phase_s is not None else None
+        t0 = clock.start(t0_grid) if t0_grid is not None else clock.start()
         self._heartbeat(t0, force=True)
         last_tick = 0
         cycle = 0

@@ -105,6 +105,13 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     wev = [w for w in b.get("watchdog_events", []) if "no valid" in (w.get("reason") or "")]
     click.echo(f"bench valve watchdog timeouts: {len(wev)}"
                + (f" (first at t={wev[0]['t']:.3f} s)" if wev else ""))
+    faults = [ev for ev in events if ev["to"] == "FAULT"]
+    if faults and t and t.get("clock") == "realtime" and not s["run"].get("rt") and \
+            t["skipped_ticks"] + t["deadline_misses"] > 0:
+        click.echo(f"note: the loop was late {t['deadline_misses']} times and skipped "
+                   f"{t['skipped_ticks']} ticks; the {len(faults)} FAULT(s) above are the "
+                   "watchdog doing its job on a loaded machine. --rt (SCHED_FIFO, locked memory,"
+                   " frozen GC) usually removes them.")
     click.echo(f"last command sent: {_fmt(c.get('last_command_v'), 1, 3)} V, Enable "
                f"{c.get('last_enable')}")
     for k, v in s.get("files", {}).items():

@@ -66,7 +66,7 @@ class Clock(ABC):
         return self.period_ns * 1e-9
 
     @abstractmethod
-    def start(self) -> int:
+    def start(self, t0_ns: int | None = None) -> int:
         """Set tick 0 to now (or to 0 s simulated) and return its time in ns."""
 
     @abstractmethod
@@ -99,8 +99,9 @@ class RealtimeClock(Clock):
         self.spin_ns = int(spin_s * 1e9)
         self.t0_ns = 0
 
-    def start(self) -> int:
-        self.t0_ns = time.monotonic_ns()
+    def start(self, t0_ns: int | None = None) -> int:
+        """Tick 0 at ``t0_ns`` (``time.monotonic_ns`` base; default now): ticks are t0 + k T."""
+        self.t0_ns = time.monotonic_ns() if t0_ns is None else int(t0_ns)
         self.tick = 0
         self.missed = 0
         self.planned_ns = self.t0_ns
@@ -141,7 +142,7 @@ class LockstepClock(Clock):
     name = "lockstep"
     simulated = True
 
-    def start(self) -> int:
+    def start(self, t0_ns: int | None = None) -> int:
         self.tick = 0
         self.missed = 0
         self.planned_ns = 0
