@@ -47,6 +47,10 @@ def test_json_output_and_controller_view(run_folder):
     assert c["wake_latency_s"]["max"] == pytest.approx(50e-6)
     assert c["compute_s"]["max"] == pytest.approx(39e-6)
     assert c["compute_s"]["p50"] == pytest.approx(34.5e-6)
+    # the run folder itself names the same log
+    by_folder = CliRunner().invoke(cli.cli, ["report", str(folder), "--json"])
+    assert by_folder.exit_code == 0, by_folder.output
+    assert json.loads(by_folder.output)["reports"][0]["buses"] == rep["buses"]
 
 
 def test_text_report_and_plots(run_folder, tmp_path):

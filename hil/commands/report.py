@@ -36,7 +36,7 @@ def _clean(value):
 
 
 @click.command("report")
-@click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--dbc", type=click.Path(dir_okay=False, path_type=Path), default=DBC_FILE,
               show_default="configs/hil.dbc",
               help="DBC giving names, lengths, nominal periods (GenMsgCycleTime) and E2E layout.")
@@ -67,7 +67,8 @@ def command(logs, dbc, no_dbc, bitrate, as_json, plots, gap_periods, burst_fract
     """Timing report of CAN logs: periods, jitter, gaps, lost frames, latency, bus load.
 
     LOG is any log python-can reads (.asc, .blf, .csv, .trc, .mf4, .db, also gzipped), a candump
-    -L file (.log, parsed fast: 2 million frames in seconds) or saved `candump -ta` output.
+    -L file (.log, parsed fast: 2 million frames in seconds), saved `candump -ta` output, or a
+    `hil run` folder (its frames.* log is used).
 
     Per CAN ID: count, nominal period (DBC GenMsgCycleTime, else detected), interval statistics
     (mean, std, min, p1, p50, p99, p99.9, max), jitter, gaps longer than --gap-periods periods,
@@ -91,13 +92,24 @@ def command(logs, dbc, no_dbc, bitrate, as_json, plots, gap_periods, burst_fract
                          burst_fraction=burst_fraction, window=window_ms * 1e-3,
                          stimulus_id=stimulus, response_id=response, worst=worst)
     summaries = []
-    for log in logs:
+    for log in [_log_in(p) for p in logs]:
         report = _one(log, specs, opts, jitter_log, not no_jitter_log, plots, build_report)
         summaries.append(report.summary)
         if not as_json:
             click.echo(render_text(report))
     if as_json:
         click.echo(json.dumps(_clean({"reports": summaries}), indent=1))
+
+
+def _log_in(path: Path) -> Path:
+    """A log file as given, or the frame log of a run folder."""
+    if not path.is_dir():
+        return path
+    found = sorted(path.glob("frames.*"))
+    if len(found) != 1:
+        raise UserInputError(f"{path}: a folder, but not a run folder with one frames.* log "
+                             f"(found {len(found)}); name the log file")
+    return found[0]
 
 
 def _one(log, specs, opts, jitter_log, use_jitter, plots, build_report):
