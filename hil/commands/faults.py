@@ -38,6 +38,13 @@ def command(only, list_cases, out, interface, channel, markdown, as_json):
         for case in CASES:
             click.echo(f"{case.name:22} {case.injected} -> {case.expected}")
         return
+    from hil.errors import UserInputError
+    from hil.fault_matrix import case_names
+
+    unknown = [n for n in only if n not in case_names()]
+    if unknown:  # before anything starts (and before re-executing in a namespace)
+        raise UserInputError(f"--only: unknown case(s) {', '.join(unknown)}; cases: "
+                             + ", ".join(case_names()))
     plan = buses.select_bus(interface, channel)
     if plan.needs_netns:
         # Rogue nodes run in this process: it must share the namespace with the runs.
