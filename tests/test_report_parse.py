@@ -245,3 +245,19 @@ def test_fuzz_frames_and_junk_are_told_apart(tmp_path_factory, items):
     assert [bytes(log.data[i, :len(e[2])]) for i, e in enumerate(expected)] == \
         [e[2] for e in expected]
     assert log.dlc.tolist() == [len(e[2]) for e in expected]
+
+
+@pytest.mark.parametrize("suffix, writer", [(".blf", can.BLFWriter), (".csv", can.CSVWriter),
+                                            (".trc", can.TRCWriter)])
+def test_other_python_can_formats(tmp_path, suffix, writer):
+    msgs = [m for m in _mixed_messages(120) if not m.is_fd and not m.is_remote_frame]
+    path = tmp_path / f"log{suffix}"
+    _write(path, msgs, writer)
+    log = read_log(path)
+    assert log.format == suffix[1:] and log.position_unit == "record"
+    assert len(log) == len(msgs) and log.issue_counts == {}
+    ts, ids, dlc, _ = _expected(msgs)
+    assert np.array_equal(log.can_id, ids) and np.array_equal(log.dlc, dlc)
+    t = log.origin + log.timestamp
+    assert np.abs((t - t[0]) - (ts - ts[0])).max() < 2e-6
+    assert all(bytes(log.data[k, :len(m.data)]) == bytes(m.data) for k, m in enumerate(msgs))
