@@ -342,6 +342,26 @@ def _node_argv(kind: str, args: dict) -> list[str]:
     return argv
 
 
+def validate_inputs(*, test=None, diff=None, scenarios=(), faults=(), run_config=None,
+                    controller_config=None, bench_config=None):
+    """Read and check every input of a run before anything starts (raises UserInputError).
+
+    Returns:
+        (settings, bench_params, controller, scenario)
+    """
+    from bench_sim.faults import load_scenario, parse_fault_flag
+    from bench_sim.params import load_bench_params
+
+    settings = load_run_settings(run_config)
+    bench_params = load_bench_params(bench_config)
+    controller, scenario, _ = build_controller(test, diff, controller_config, bench_params)
+    for s in scenarios:
+        load_scenario(s)
+    for i, f in enumerate(faults, start=1):
+        parse_fault_flag(f, i)
+    return settings, bench_params, controller, scenario
+
+
 def run_hil(*, test: str | None = None, diff: str | None = None, duration: float | None = None,
             interface: str | None = None, channel: str | None = None, clock: str = "realtime",
             scenarios: tuple = (), faults: tuple = (), out_dir: Path | None = None,
@@ -355,18 +375,13 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     """
     import can
 
-    from bench_sim.faults import find_scenario, load_scenario, parse_fault_flag
-    from bench_sim.params import load_bench_params
+    from bench_sim.faults import find_scenario
     from hil import buses
     from hil.frames import load_codecs
 
-    settings = load_run_settings(run_config)
-    bench_params = load_bench_params(bench_config)
-    controller, scenario, _ = build_controller(test, diff, controller_config, bench_params)
-    for s in scenarios:
-        load_scenario(s)  # validate before anything starts
-    for i, f in enumerate(faults, start=1):
-        parse_fault_flag(f, i)
+    settings, bench_params, controller, scenario = validate_inputs(
+        test=test, diff=diff, scenarios=scenarios, faults=faults, run_config=run_config,
+        controller_config=controller_config, bench_config=bench_config)
     codecs = load_codecs()
     if plan is None:
         plan = buses.select_bus(interface, channel)

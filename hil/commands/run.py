@@ -49,8 +49,10 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     PNG summary and the configs used.
     """
     from hil import buses
-    from hil.launcher import run_hil
+    from hil.launcher import run_hil, validate_inputs
 
+    validate_inputs(test=test, diff=diff, scenarios=scenario, faults=fault, run_config=run_config,
+                    controller_config=controller_config, bench_config=bench_config)
     plan = buses.select_bus(interface, channel)
     if plan.needs_netns:
         click.echo(plan.message, err=True)

@@ -1,0 +1,106 @@
+"""The control node's safety behaviour: disarmed start, ramp-in, soft limits, the C firmware."""
+import threading
+
+import can
+import numpy as np
+import pytest
+
+from bench_sim.model import rest_state
+from bench_sim.process import BenchNode, BenchOptions
+from hil.control_process import ControlNode, ControlOptions
+from hil.controller import Controller
+from hil.errors import UserInputError
+from hil.rt.clocks import make_clock
+from hil.rt.mapped import load_records
+from hil.rt.states import State
+
+from test_hil_virtual import CFG, CODECS, PARAMS
+
+
+def run(tmp_path, controller, x0=None, duration=1.0, **options):
+    bus_b = can.Bus(interface="virtual", channel="ctl" + str(tmp_path))
+    bus_c = can.Bus(interface="virtual", channel="ctl" + str(tmp_path))
+    bench = BenchNode(bus_b, CODECS, PARAMS, make_clock("lockstep", PARAMS.period), None,
+                      BenchOptions(record_path=tmp_path / "bench.npy"), x0=x0)
+    opts = dict(duration_s=duration, arm_after=1, signals_path=tmp_path / "control.npy")
+    opts.update(options)
+    node = ControlNode(bus_c, CODECS, controller, make_clock("lockstep", 1e-3),
+                       options=ControlOptions(**opts))
+    th = threading.Thread(target=bench.run)
+    th.start()
+    try:
+        summary = node.run()
+    finally:
+        bench.stop_event.set()
+        th.join(timeout=20)
+        bus_b.shutdown()
+        bus_c.shutdown()
+    return summary, load_records(tmp_path / "control.npy"), load_records(tmp_path / "bench.npy")
+
+
+def test_disarmed_controller_sends_zero_volts_and_gives_up_cleanly(tmp_path):
+    summary, control, truth = run(tmp_path, Controller.from_config(CFG, PARAMS), arm=False,
+                                  arm_timeout_s=0.3)
+    assert summary["state"] == "STOPPED" and "arming not requested" in summary["error"]
+    assert np.all(control["state"] == State.INIT) and np.all(control["u"] == 0.0)
+    assert np.all(truth["u"] == 0.0)  # the bench never had an enabled command
+    assert summary["commands_sent"] == len(control) + 1  # one per cycle, plus the final 0 V
+
+
+def test_ramp_in_from_an_offset_start(tmp_path):
+    summary, control, truth = run(tmp_path, Controller.from_config(CFG, PARAMS),
+                                  x0=rest_state(PARAMS, 0.02), duration=1.5, ramp_in_s=1.0)
+    assert "ramping in from 20.00 mm" in summary["arming"][0]["note"]
+    run_ = control[control["state"] == State.RUN]
+    assert run_["y_ref"][0] == pytest.approx(0.02, abs=1e-6)  # starts where the rod is
+    ref_at_1s = run_["y_ref"][np.argmin(np.abs(run_["t_ref"] - 1.0))]
+    assert abs(ref_at_1s) < 1e-6  # reaches the reference's start (0 m) after the ramp
+    assert np.max(np.abs(run_["y_meas"] - run_["y_ref"])) < 0.5e-3  # no jump, no big transient
+
+
+def test_soft_limit_trips_before_the_end_stop(tmp_path):
+    summary, control, truth = run(tmp_path, Controller.from_config(CFG, PARAMS), duration=2.0,
+                                  soft_limit_m=0.025)  # test 1 goes to +-30 mm
+    fault = [e for e in summary["supervisor"]["events"] if e["to"] == "FAULT"]
+    assert fault and fault[0]["fault"] == "SOFT_LIMIT"
+    k = fault[0]["cycle"]
+    assert abs(control["y_meas"][k]) > 0.025 and abs(control["y_meas"][k - 1]) <= 0.025
+    assert np.all(control["u"][k:] == 0.0)
+    assert np.max(np.abs(truth["y"])) < PARAMS.half_stroke
+
+
+def test_firmware_controller_over_can_matches_python(tmp_path):
+    try:
+        from hil.firmware import FirmwareController
+        fw = FirmwareController.from_config(CFG, PARAMS)
+    except UserInputError as exc:
+        pytest.skip(f"C firmware library not available: {exc}")
+    (tmp_path / "py").mkdir()
+    (tmp_path / "fw").mkdir()
+    _, py, _ = run(tmp_path / "py", Controller.from_config(CFG, PARAMS), duration=1.5)
+    s, c, _ = run(tmp_path / "fw", fw, duration=1.5, firmware=True)
+    assert s["state"] == "STOPPED"
+    run_py = py[py["state"] == State.RUN]
+    run_fw = c[c["state"] == State.RUN]
+    n = min(len(run_py), len(run_fw))
+    assert np.max(np.abs(run_py["y_meas"][:n] - run_fw["y_meas"][:n])) < 1e-9
+    assert np.max(np.abs(run_py["u"][:n] - run_fw["u"][:n])) < 1e-6
+
+
+@pytest.mark.parametrize("args, words", [
+    (["run", "--scenario", "no_such_scenario"], "no_such_scenario"),
+    (["run", "--fault", "drop,frame=Nope"], "--fault #1"),
+    (["run", "--test", "7"], "--test '7'"),
+    (["bench", "--fault", "explode"], "kind"),
+    (["control", "--test", "7"], "--test '7'"),
+])
+def test_bad_input_exits_2_before_anything_starts(args, words, tmp_path):
+    from click.testing import CliRunner
+
+    import cli
+
+    result = CliRunner().invoke(cli.cli, args + (["--out", str(tmp_path / "r")]
+                                                 if args[0] == "run" else []))
+    assert result.exit_code == 2, result.output
+    assert words in result.output
+    assert not (tmp_path / "r").exists()
