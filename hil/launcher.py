@@ -192,6 +192,16 @@ def analyse(run_dir: str | Path, criteria_start: float = 1.0, lead: float = 0.0)
     e_true = b["y"] - c["y_ref"]
     e_v = c["v_est"] - bl["v"]
     e_a = c["a_est"] - bl["a"]
+    # The paper's criteria: estimates against the reference at the instant they belong to.
+    ref_shift = int(round(lead / (bench["t"][1] - bench["t"][0]))) if len(bench) > 1 else 0
+    cyc = control["cycle"]
+    pos = {int(k): i for i, k in enumerate(cyc)}
+    nxt = np.array([pos.get(int(k) + ref_shift, -1) for k in c["cycle"]])
+    okr = nxt >= 0
+    ref_later = control[nxt[okr]]
+    same_run = ref_later["state"] == 1
+    e_vr = c["v_est"][okr][same_run] - ref_later["v_ref"][same_run]
+    e_ar = c["a_est"][okr][same_run] - ref_later["a_ref"][same_run]
     rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
     out.update({
         "max_position_error_m": float(np.max(np.abs(e_meas))),
@@ -201,6 +211,10 @@ def analyse(run_dir: str | Path, criteria_start: float = 1.0, lead: float = 0.0)
         "max_acceleration_estimation_error_m_s2": float(np.max(np.abs(e_a))),
         "rms_velocity_estimation_error_m_s": rms(e_v),
         "rms_acceleration_estimation_error_m_s2": rms(e_a),
+        "max_velocity_error_vs_reference_m_s": float(np.max(np.abs(e_vr))) if len(e_vr)
+        else math.nan,
+        "max_acceleration_error_vs_reference_m_s2": float(np.max(np.abs(e_ar))) if len(e_ar)
+        else math.nan,
         "max_abs_command_v": float(np.max(np.abs(c["u"]))),
     })
     return out

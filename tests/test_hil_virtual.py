@@ -82,6 +82,19 @@ def test_lockstep_closed_loop_equals_the_simulation(tmp_path):
     # lossless, so the only difference the CAN path makes is the command's 1 mV resolution.
     assert np.array_equal(run["y_meas"], quantised["y_meas"])
     assert np.max(np.abs(run["u"] - quantised["u"])) <= 0.0005 + 1e-12
+    # The launcher's analysis of the records gives the simulation's own criteria.
+    from hil.launcher import analyse
+
+    got = analyse(tmp_path, 1.0, quantised.lead)
+    want = quantised.criteria(1.0)
+    for ours, theirs in (("max_position_error_m", "max_position_error"),
+                         ("max_true_position_error_m", "max_true_position_error"),
+                         ("max_velocity_error_vs_reference_m_s", "max_velocity_error"),
+                         ("max_acceleration_error_vs_reference_m_s2", "max_acceleration_error"),
+                         ("max_velocity_estimation_error_m_s", "max_velocity_estimation_error"),
+                         ("max_acceleration_estimation_error_m_s2",
+                          "max_acceleration_estimation_error")):
+        assert got[ours] == pytest.approx(want[theirs], rel=1e-9, abs=1e-12), ours
     # Against the unquantised simulation the max tracking error after 1 s differs by what that
     # 0.5 mV does through the discontinuous differentiator: measured 3 um here; 5 um allowed
     # (3 % of the paper's 0.18 mm).

@@ -76,9 +76,13 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
                f" cycles): max |e| {_fmt(e.get('max_position_error_m'), 1e3)} mm measured, "
                f"{_fmt(e.get('max_true_position_error_m'), 1e3)} mm true; RMS "
                f"{_fmt(e.get('rms_position_error_m'), 1e3)} mm")
+    click.echo(f"estimation vs reference (the paper's criteria): max |v err| "
+               f"{_fmt(e.get('max_velocity_error_vs_reference_m_s'), 1, 4)} m/s, max |a err| "
+               f"{_fmt(e.get('max_acceleration_error_vs_reference_m_s2'), 1, 3)} m/s^2")
     click.echo(f"estimation vs bench truth: max |v err| "
                f"{_fmt(e.get('max_velocity_estimation_error_m_s'), 1, 4)} m/s, max |a err| "
-               f"{_fmt(e.get('max_acceleration_estimation_error_m_s2'), 1, 3)} m/s^2")
+               f"{_fmt(e.get('max_acceleration_estimation_error_m_s2'), 1, 3)} m/s^2 (the "
+               "model's true acceleration carries friction and pressure ripple)")
     if t:
         for key, label in (("wake_latency_us", "wake latency"), ("period_us", "period"),
                            ("compute_us", "compute"), ("sample_age_us", "sample age")):
