@@ -79,3 +79,26 @@ def test_report_of_a_lockstep_run_matches_the_run_summary(lockstep_run):
     assert c["deadline_misses"] == control["timing"]["deadline_misses"]
     assert c["compute_s"]["p50"] == pytest.approx(control["timing"]["compute_us"]["p50"] * 1e-6)
     assert c["clock"].startswith("lockstep")
+
+
+@pytest.mark.slow
+def test_report_counts_frames_dropped_by_an_injected_fault(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "cli", "run", "--clock", "lockstep",
+                           "--duration", "1", "--out", str(out), "--json", "--fault",
+                           "drop,frame=EncoderPosition,start_s=0.5,duration_s=0.01"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = json.loads((out / "summary.json").read_text())
+    assert not any(run["exit_codes"]), run["exit_codes"]
+    (hits,) = run["bench"]["fault_hits"].values()
+    assert hits == 10  # 10 ms of 1 ms frames
+    result = CliRunner().invoke(cli.cli, ["report", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    (bus,) = json.loads(result.output)["reports"][0]["buses"]
+    enc = next(e for e in bus["ids"] if e["id"] == "0x030")
+    assert enc["count"] == run["bench"]["frames_sent"]["EncoderPosition"]
+    assert enc["counters"]["skipped"] == hits == run["control"]["frames"]["EncoderPosition"]["lost"]
+    assert enc["counters"]["skip_events"] == 1
+    (skip,) = enc["counters"]["worst_skips"][:1]
+    assert skip["skipped"] == hits
