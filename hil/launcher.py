@@ -427,7 +427,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     common = {"interface": plan.interface, "channel": plan.channel, "clock": clock}
     bench_args = dict(common, record=run_dir / "bench.npy", summary=run_dir / "bench.json",
                       scenario=list(scenarios), fault=list(faults), bench_config=bench_config,
-                      run_config=run_config, rt=rt)
+                      run_config=run_config, rt=rt, record_seconds=duration + 30.0)
     control_args = dict(common, test=test, diff=diff, duration=duration,
                         jitter=run_dir / "jitter.npy", signals=run_dir / "control.npy",
                         summary=run_dir / "control.json", controller_config=controller_config,
@@ -570,7 +570,8 @@ def _in_process_nodes(plan, codecs, bench_params, controller, scenario, settings
     bench = BenchNode(bus_b, codecs, bench_params, bench_clock, scen, BenchOptions(
         valve_timeout_s=settings["bench"]["valve_timeout_s"],
         heartbeat_period_s=settings["bench"]["heartbeat_period_s"],
-        record_path=run_dir / "bench.npy", summary_path=run_dir / "bench.json"))
+        record_path=run_dir / "bench.npy", summary_path=run_dir / "bench.json",
+        capacity=int((duration + 30.0) / period) + 16))
     node = control_node_from_settings(bus_c, codecs, controller, settings, clock_name, period,
                                       duration, run_dir / "jitter.npy", run_dir / "control.npy",
                                       run_dir / "control.json", recovery, physical=False,

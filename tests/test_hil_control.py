@@ -104,3 +104,31 @@ def test_bad_input_exits_2_before_anything_starts(args, words, tmp_path):
     assert result.exit_code == 2, result.output
     assert words in result.output
     assert not (tmp_path / "r").exists()
+
+
+def test_launcher_single_process_virtual_fallback(tmp_path):
+    """The last fallback: python-can's virtual bus, both nodes as threads of one process."""
+    from hil import buses
+    from hil.launcher import run_hil
+
+    plan = buses.select_bus("virtual", "launcher-test")
+    assert plan.single_process
+    lines = []
+    result = run_hil(test="1", duration=1.5, clock="lockstep", plan=plan,
+                     out_dir=tmp_path / "run", csv=True, echo=lines.append,
+                     faults=("drop,frame=EncoderPosition,start_s=1.2,duration_s=0.05",))
+    assert any("two threads of this process" in line for line in lines)
+    s = result.summary
+    assert s["control"]["state"] == "STOPPED" and s["control"]["last_command_v"] == 0.0
+    assert [e["fault"] for e in s["control"]["supervisor"]["events"] if e["to"] == "FAULT"] == \
+        ["ENCODER_TIMEOUT"]
+    assert s["errors"]["max_position_error_m"] < 0.2e-3
+    run_dir = result.run_dir
+    for name in ("frames.log", "jitter.npy", "jitter.csv", "control.npy", "bench.npy",
+                 "summary.png", "summary.json", "bench.toml", "controller.toml", "run.toml",
+                 "run.json"):
+        assert (run_dir / name).exists(), name
+    # The frame log has every command the controller sent.
+    n = sum(1 for m in can.LogReader(str(run_dir / "frames.log"))
+            if m.arbitration_id == CODECS.valve_command.frame_id)
+    assert n == s["control"]["commands_sent"]

@@ -31,10 +31,12 @@ import click
               help="Write the true state of every step here (.npy).")
 @click.option("--summary", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the bench's summary here (.json) at the end.")
+@click.option("--record-seconds", type=click.FloatRange(min=1.0), default=600.0,
+              show_default=True, help="Length of the --record ring [s of bench time].")
 @click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO, locked memory, frozen GC.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(interface, channel, clock, duration, scenario, fault, bench_config, run_config,
-            valve_timeout, record, summary, rt, as_json):
+            valve_timeout, record, summary, record_seconds, rt, as_json):
     """Run the simulated bench (cylinder, servovalve, sensors) on a CAN bus.
 
     Every period it sends EncoderPosition and ChamberPressures frames, applies the newest valid
@@ -67,7 +69,8 @@ def command(interface, channel, clock, duration, scenario, fault, bench_config, 
     granted = apply_realtime() if rt else None
     opts = BenchOptions(valve_timeout_s=valve_timeout or settings["bench"]["valve_timeout_s"],
                         heartbeat_period_s=settings["bench"]["heartbeat_period_s"],
-                        duration_s=duration, record_path=record, summary_path=summary)
+                        duration_s=duration, record_path=record, summary_path=summary,
+                        capacity=int(record_seconds / params.period) + 16)
     clk = make_clock(clock, params.period, **({"spin_s": 0.0} if clock == "realtime" else {}))
     node = BenchNode(bus, codecs, params, clk, scen, opts)
     install_stop_handlers(node.stop_event)
