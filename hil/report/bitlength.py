@@ -293,8 +293,9 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
         bin_index: optional ``((timestamps - timestamps[0]) / window).astype(int64)`` (same).
 
     Returns:
-        dict with ``mean`` (whole log), ``peak`` (largest load in any window of ``window`` s,
-        found over windows starting at each frame), ``peak_time`` (s, start of that window) and
+        dict with ``mean`` (all bits over the time from the first to the last frame), ``peak``
+        (largest load in any window of ``window`` s, found over windows starting at each frame;
+        NaN if the log is shorter than one window), ``peak_time`` (s, start of that window) and
         ``bins``: (start times, loads) of consecutive whole windows from the first frame (a
         partial last window is left out), for plots and percentiles.
         Loads are fractions of the bus capacity (1.0 = 100 %).
@@ -312,10 +313,13 @@ def load_windows(timestamps: np.ndarray, bits: np.ndarray, bitrate: float,
     in_window = cumulative[end] - cumulative[:-1]
     best = int(np.argmax(in_window))
     peak = float(in_window[best]) / bitrate / window
+    if duration < window:  # no whole window in the log: a "peak" would be below the mean
+        peak, best = float("nan"), None
     t0 = float(timestamps[0])
     nbins = max(1, int(np.floor(duration / window)))  # whole windows only: no partial last bin
     which = bin_index if bin_index is not None else ((timestamps - t0) / window).astype(np.int64)
     per_bin = np.bincount(which, weights=bits, minlength=nbins)[:nbins]
     starts = t0 + window * np.arange(nbins)
-    return {"mean": mean, "peak": peak, "peak_time": float(timestamps[best]),
+    return {"mean": mean, "peak": peak,
+            "peak_time": float(timestamps[best]) if best is not None else None,
             "bins": (starts, per_bin / bitrate / window)}

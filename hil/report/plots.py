@@ -92,6 +92,10 @@ def write_plots(report: FileReport, folder: str | Path) -> list[Path]:
                 ax.plot(t, y, ".", ms=1.5, color="tab:blue", rasterized=True)
                 if s["period"]:
                     ax.axhline(s["period"] * 1e6, color="tab:red", lw=0.8)
+                lo, hi = float(y.min()), float(y.max())
+                if s["period"]:
+                    lo, hi = min(lo, s["period"] * 1e6), max(hi, s["period"] * 1e6)
+                ax.set_ylim(lo / 1.5, hi * 1.5)  # before the log scale: no singular autoscale
                 ax.set_yscale("log")
                 ax.set_ylabel("us (log)")
                 ax.set_title(f"{key} {names[key]}", fontsize=9, loc="left")

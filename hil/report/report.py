@@ -205,11 +205,16 @@ def _render_bus(b: dict, unit: str) -> list[str]:
     out += ["", f"  Bus load at {load['bitrate'] / 1e3:g} kbit/s (exact stuffing; bounds: no "
                 f"stuffing / worst-case stuffing):"]
     ex, no, wc = load["exact"], load["nominal"], load["worst"]
-    out.append(f"    mean {100 * ex['mean']:.2f} % ({100 * no['mean']:.2f} / {100 * wc['mean']:.2f})"
-               f", peak in {load['window_s'] * 1e3:g} ms: {100 * ex['peak']:.2f} % "
-               f"({100 * no['peak']:.2f} / {100 * wc['peak']:.2f})"
-               + (f" at {_at(ex['peak_window'], unit)}" if ex["peak_window"] else ""))
-    if ex["peak"] > 1.0:
+
+    def pct(x):
+        return "-" if x is None or not math.isfinite(x) else f"{100 * x:.2f}"
+
+    out.append(f"    mean {pct(ex['mean'])} % ({pct(no['mean'])} / {pct(wc['mean'])})"
+               f", peak in {load['window_s'] * 1e3:g} ms: {pct(ex['peak'])} % "
+               f"({pct(no['peak'])} / {pct(wc['peak'])})"
+               + (f" at {_at(ex['peak_window'], unit)}" if ex["peak_window"] else
+                  " (log shorter than one window)"))
+    if ex["peak"] is not None and math.isfinite(ex["peak"]) and ex["peak"] > 1.0:
         out.append("    (a load above 100 % means the timestamps are not wire times: a virtual bus "
                    "or software timestamps bunching frames)")
     if load["exact_is_approximate_for_fd"]:
