@@ -326,8 +326,10 @@ def _baseline(duration_s: float) -> subprocess.Popen | None:
 def _baseline_result(proc: subprocess.Popen | None) -> dict | None:
     if proc is None:
         return None
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # the run ended early: cyclictest reports on SIGINT
     try:
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=10)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.communicate()
