@@ -24,10 +24,12 @@ import click
 @click.option("--firmware", is_flag=True, help="Use the C firmware's control step (hil.firmware).")
 @click.option("--recovery", type=click.Choice(["latched", "auto"]), default=None,
               help="How FAULT is left (default from run.toml [watchdog]).")
-@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="Gains, differentiator, scenarios (default configs/controller.toml).")
 @click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path),
               help="Nominal model of the law (default configs/bench.toml).")
-@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="HIL settings: watchdog, arming, soft limit (default configs/run.toml).")
 @click.option("--jitter", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Per-cycle timing log (.npy).")
 @click.option("--signals", type=click.Path(dir_okay=False, path_type=Path), default=None,

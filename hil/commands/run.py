@@ -34,9 +34,12 @@ def _fmt(value, scale=1.0, digits=3):
               show_default=True, help="Frame log format (python-can's writers; log = candump).")
 @click.option("--csv", is_flag=True, help="Also write the jitter log as CSV.")
 @click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO, locked memory, frozen GC.")
-@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="HIL settings: watchdog, arming, loop phase (default configs/run.toml).")
+@click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="Gains, differentiator, scenarios (default configs/controller.toml).")
+@click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="Bench parameters (default configs/bench.toml).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(test, diff, duration, interface, channel, clock, scenario, fault, out, log_format,
             csv, rt, run_config, controller_config, bench_config, as_json):
