@@ -261,3 +261,35 @@ def test_other_python_can_formats(tmp_path, suffix, writer):
     t = log.origin + log.timestamp
     assert np.abs((t - t[0]) - (ts - ts[0])).max() < 2e-6
     assert all(bytes(log.data[k, :len(m.data)]) == bytes(m.data) for k, m in enumerate(msgs))
+
+
+def test_real_candump_outputs_agree(tmp_path):
+    """Files written by can-utils' candump itself (see tests/report_data/README.md)."""
+    from pathlib import Path
+
+    data = Path(__file__).parent / "report_data"
+    log_l = read_log(data / "candump_L.log")
+    ta = read_log(data / "candump_ta.txt")
+    ta_x = read_log(data / "candump_ta_ax.txt")
+    pycan = read_log_python_can(data / "candump_L.log")
+    for log in (log_l, ta, ta_x, pycan):
+        assert len(log) == 343 and log.issue_counts == {}
+    assert (log_l.format, ta.format, ta_x.format) == ("candump-log", "candump-text",
+                                                      "candump-text")
+    for name in ("timestamp", "can_id", "dlc", "data"):
+        assert np.array_equal(getattr(log_l, name), getattr(ta, name)), name
+        assert np.array_equal(getattr(log_l, name), getattr(ta_x, name)), name
+    for name in ("can_id", "dlc", "data", "flags"):
+        assert np.array_equal(getattr(log_l, name), getattr(pycan, name)), name
+    assert np.array_equal(log_l.flags, ta_x.flags)
+    assert np.array_equal(log_l.flags & (0xFF ^ FLAG_BRS), ta.flags)  # plain -ta: no BRS shown
+    counts = {i: int((log_l.can_id == i).sum()) for i in (0x030, 0x1ABCDEF0, 0x123, 0x701,
+                                                           0x124, 0x555)}
+    assert counts == {0x030: 300, 0x1ABCDEF0: 20, 0x123: 5, 0x701: 10, 0x124: 5, 0x555: 3}
+    assert (log_l.flags[log_l.can_id == 0x123] == FLAG_REMOTE).all()
+    assert (log_l.dlc[log_l.can_id == 0x123] == 3).all()
+    assert (log_l.flags[log_l.can_id == 0x124] == FLAG_FD | FLAG_BRS).all()
+    assert (log_l.dlc[log_l.can_id == 0x124] == 12).all()
+    assert (log_l.flags[log_l.can_id == 0x1ABCDEF0] == FLAG_EXTENDED).all()
+    enc = log_l.data[log_l.can_id == 0x030]
+    assert enc[:, 0].tolist() == [k & 0xFF for k in range(300)]  # cangen -D i

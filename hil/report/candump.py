@@ -20,6 +20,7 @@ reported with its number, never guessed at.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -390,7 +391,11 @@ def _parse_text_line(text: str) -> _Frame:
         raise ValueError("expected '(timestamp) channel ID [len] data'")
     channel = parts[1]
     rest = parts[2:]
-    if rest[0] in ("TX", "RX"):  # candump -x: direction and two flag columns
+    extra_flags = 0
+    if rest[0] in ("TX", "RX"):  # candump -x: direction, then 'B' (BRS) or '-', 'E' (ESI) or '-'
+        if len(rest) < 3:
+            raise ValueError("candump -x columns incomplete")
+        extra_flags = (FLAG_BRS if rest[1] == "B" else 0) | (FLAG_ESI if rest[2] == "E" else 0)
         rest = rest[3:]
     if len(rest) < 2:
         raise ValueError("expected 'ID [len] data' after the channel")
@@ -408,7 +413,7 @@ def _parse_text_line(text: str) -> _Frame:
         raise ValueError(f"length field '{len_text}' not in brackets")
     length = int(len_text[1:-1], 16 if len_text[0] == "{" else 10)
     if len_text.startswith("[") and len(len_text) == 4:  # "[12]": two digits mean CAN FD
-        flags |= FLAG_FD
+        flags |= FLAG_FD | extra_flags
     body = rest[2:]
     if body[:2] == ["remote", "request"]:
         if length > 8:
@@ -437,14 +442,13 @@ def _text_template(text: str):
     close = text.index(")")
     dot = text.index(".", open_pos, close)
     channel = frame[5]
-    chan_start = text.index(channel, close)
-    chan_end = chan_start + len(channel)
-    id_start = len(text) - len(text[chan_end:].lstrip())
-    id_width = 8 if frame[2] & FLAG_EXTENDED else 3
-    bracket = text.index("[", id_start)
-    if text[bracket + 2] != "]":
-        return None
-    if text[open_pos + 1:open_pos + 2] == "" or " " in text[id_start:id_start + id_width]:
+    tokens = [(m.start(), m.group()) for m in re.finditer(r"\S+", text)]
+    chan_start = tokens[1][0]
+    skip = 3 if tokens[2][1] in ("TX", "RX") else 0  # candump -x columns (not checked per line)
+    id_start, id_text = tokens[2 + skip]
+    bracket = tokens[3 + skip][0]
+    id_width = len(id_text)
+    if tokens[1][1] != channel or text[bracket + 2:bracket + 3] != "]":
         return None
     return {"seconds": frame[0][0], "open": open_pos, "close": close, "dot": dot,
             "chan_start": chan_start,
