@@ -254,16 +254,17 @@ def plot_run(run_dir: str | Path, title: str = "") -> Path:
         a.grid(True, alpha=0.3)
     lat = (j["wake_ns"] - j["planned_ns"]) * 1e-3
     comp = j["compute_ns"] * 1e-3
-    if len(lat) and lat.max() > 0:
-        bins = np.logspace(-1, max(1.0, math.log10(max(lat.max(), comp.max()) + 1)), 60)
-        ax[4].hist(np.clip(lat, 0.1, None), bins=bins, alpha=0.6, label="wake latency")
+    if len(comp):
+        top = max(lat.max() if len(lat) else 0.0, comp.max())
+        bins = np.logspace(-1, max(1.0, math.log10(top + 1)), 60)
+        if lat.max() > 0:
+            ax[4].hist(np.clip(lat, 0.1, None), bins=bins, alpha=0.6, label="wake latency")
+        else:
+            ax[4].set_title("lockstep clock: no wake latency (simulated time)", fontsize=9)
         ax[4].hist(np.clip(comp, 0.1, None), bins=bins, alpha=0.6, label="compute time")
         ax[4].set_xscale("log")
         ax[4].set_yscale("log")
         ax[4].legend()
-    else:
-        ax[4].text(0.5, 0.5, "lockstep clock: no wall-clock timing", ha="center",
-                   transform=ax[4].transAxes)
     ax[4].set_xlabel("[us]")
     ax[4].set_ylabel("cycles")
     fig.suptitle(title or run_dir.name)
@@ -415,7 +416,9 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         shutil.copyfile(src, run_dir / name)
     for s in scenarios:
         shutil.copyfile(find_scenario(s), run_dir / f"scenario-{Path(s).stem}.toml")
-    record = {"test": test, "diff": diff or "(config)", "duration_s": duration, "clock": clock,
+    diff_name = diff or getattr(getattr(controller, "differentiator", None), "name", None) \
+        or "(config)"
+    record = {"test": test, "diff": diff_name, "duration_s": duration, "clock": clock,
               "scenarios": list(scenarios), "faults": list(faults), "rt": rt,
               "bus": plan.as_dict(), "started": stamp, "python": sys.version.split()[0]}
     (run_dir / "run.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -633,8 +636,9 @@ def _summarize_run(run_dir: Path, record: dict, scenario, controller, baseline_p
         files["jitter_csv"] = str(jitter.to_csv(jitter.load(run_dir / "jitter.npy"),
                                                 run_dir / "jitter.csv"))
     try:
-        files["plot"] = str(plot_run(run_dir, f"{record['test'] or 'default'} / "
-                                              f"{record['diff']} / {record['clock']}"))
+        files["plot"] = str(plot_run(run_dir, f"test {record['test'] or '(config)'}, "
+                                              f"{record['diff']}, {record['clock']} clock, "
+                                              f"{record['bus']['interface']}"))
     except (UserInputError, ValueError, OSError) as exc:
         files["plot_error"] = str(exc)
     summary["files"] = files
