@@ -398,7 +398,10 @@ def _analyse_channel(log: FrameLog, arrays: dict, channel: str, specs: dict,
     resp = _trusted_indices(arrays, (opts.response_id, False), specs)
     arrays.pop("trusted", None)
     resp_spec = specs.get((opts.response_id, False))
-    echo_byte = resp_spec.echo_byte if resp_spec is not None else None
+    stim_spec = specs.get((opts.stimulus_id, False))
+    # the echo pairing needs a counter to echo (the stimulus's E2E alive counter, byte 6)
+    echo_byte = resp_spec.echo_byte if (resp_spec is not None and stim_spec is not None
+                                        and stim_spec.e2e) else None
     lat = _pair_latency(arrays, stim, resp, echo_byte, where, opts)
     summary["latency"] = lat["summary"] if lat else None
     series["latency"] = lat["series"] if lat else None
