@@ -187,6 +187,7 @@ class BenchNode:
         self.records: MappedRecords | None = None
         self.error: str | None = None
         self.u_applied = 0.0
+        self.send_timing: dict | None = None
         self._listen_guard_ns = int(self.options.listen_guard_s * 1e9)
 
     # -- receiving ----------------------------------------------------------------------------
@@ -523,15 +524,30 @@ class BenchNode:
             except can.CanError:
                 pass
             if self.records is not None:
+                self.send_timing = self._send_timing()
                 self.records.close()
         summary = self.summary()
         if opts.summary_path is not None:
             Path(opts.summary_path).write_text(json.dumps(summary, indent=2) + "\n")
         return summary
 
+    def _send_timing(self) -> dict | None:
+        """Intervals between the bench's sensor-frame sends (wall time), in microseconds."""
+        if self.lockstep or self.records is None:
+            return None
+        from hil.rt.jitter import percentiles
+
+        v = self.records.views
+        n = min(self.step, self.records.capacity)
+        valid = v["valid"][:n] == 1
+        order = np.argsort(v["cycle"][:n][valid], kind="stable")
+        wall = v["wall_ns"][:n][valid][order]
+        return percentiles(np.diff(wall)) if len(wall) > 1 else None
+
     def summary(self) -> dict:
         """What the bench saw and did (for the launcher's report)."""
         return {
+            "send_interval_us": self.send_timing,
             "steps": self.step,
             "bench_time_s": self.step * self.period,
             "clock": self.clock.name,

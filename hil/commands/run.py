@@ -92,6 +92,11 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
             p = t[key]
             click.echo(f"{label:>13} [us]: p50 {_fmt(p['p50'], 1, 1)}  p99 {_fmt(p['p99'], 1, 1)}"
                        f"  p99.9 {_fmt(p['p99.9'], 1, 1)}  max {_fmt(p['max'], 1, 1)}")
+        bt = b.get("send_interval_us")
+        if bt:
+            click.echo(f"bench send interval [us]: p50 {_fmt(bt['p50'], 1, 1)}  p99 "
+                       f"{_fmt(bt['p99'], 1, 1)}  p99.9 {_fmt(bt['p99.9'], 1, 1)}  max "
+                       f"{_fmt(bt['max'], 1, 1)}")
         click.echo(f"deadline misses {t['deadline_misses']}, skipped ticks {t['skipped_ticks']}"
                    f" of {t['cycles']} cycles ({t['clock']})")
     base = s.get("baseline")
