@@ -293,3 +293,19 @@ def test_real_candump_outputs_agree(tmp_path):
     assert (log_l.flags[log_l.can_id == 0x1ABCDEF0] == FLAG_EXTENDED).all()
     enc = log_l.data[log_l.can_id == 0x030]
     assert enc[:, 0].tolist() == [k & 0xFF for k in range(300)]  # cangen -D i
+
+
+def test_a_header_of_junk_does_not_defeat_the_vectorised_path(tmp_path, monkeypatch):
+    from hil.report import candump
+
+    calls = []
+    real = candump._parse_log_line
+    monkeypatch.setattr(candump, "_parse_log_line", lambda text: calls.append(text) or real(text))
+    lines = [f"# comment {k}" for k in range(40)] + _good_lines(2000)
+    path = tmp_path / "header.log"
+    path.write_text("\n".join(lines) + "\n")
+    log = read_log(path)
+    assert len(log) == 2000 and log.issue_counts == {"not_a_frame": 40}
+    assert log.position[0] == 41
+    # the per-line parser saw the junk, the template probes and a few sniffed lines, not 2000
+    assert len(calls) < 200

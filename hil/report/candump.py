@@ -511,7 +511,10 @@ def _parse(raw: bytes, template_of, apply_template, parse_line) -> ParsedLines:
     origin = None
     while len(remaining) >= _MIN_TEMPLATE_LINES and templates_tried < _MAX_TEMPLATES:
         template = None
-        for probe in remaining[:16].tolist():  # first fitting line among the next few
+        # the first fitting line among the next few, else among lines spread over the file
+        # (a header of non-frame lines must not send the whole file to the slow path)
+        probes = np.concatenate((remaining[:16], remaining[::max(1, len(remaining) // 48)]))
+        for probe in probes.tolist():
             text = raw[starts[probe]:ends[probe]].decode("ascii", "replace")
             template = template_of(text)
             if template is not None:
