@@ -130,6 +130,8 @@ def _one(log, specs, opts, jitter_log, use_jitter, plots, build_report):
             done.add(stage)
             bar.set_postfix_str(stage)
             bar.update(1)
+        elif stage.startswith("read "):  # python-can formats: records so far
+            bar.set_postfix_str(stage)
 
     try:
         progress("read")

@@ -180,6 +180,7 @@ def read_log_python_can(path: str | Path, progress: Callable[[str], None] | None
 
     Positions are record numbers (python-can does not give line numbers). If the reader fails
     part-way, the frames read so far are kept and the failure is reported as an issue.
+    ``progress`` is told ``"read <n> records"`` every ``chunk`` records.
     """
     import can  # imported here: python-can's import costs ~0.2 s, the fast path does not need it
 
@@ -224,7 +225,7 @@ def read_log_python_can(path: str | Path, progress: Callable[[str], None] | None
                     channels.append(name)
                 channels_of.append(k)
                 if progress and count % chunk == 0:
-                    progress("read")
+                    progress(f"read {count} records")
     except Exception as exc:  # noqa: BLE001 - any reader failure: keep what was read, report it
         failure = f"python-can's reader stopped after {count} records: {type(exc).__name__}: {exc}"
     n = len(timestamps)
