@@ -186,6 +186,7 @@ class BenchNode:
                      "BenchHeartbeat": 0, "BenchEmergency": 0}
         self.records: MappedRecords | None = None
         self.error: str | None = None
+        self.realtime_granted: dict | None = None
         self.u_applied = 0.0
         self.send_timing: dict | None = None
         self._listen_guard_ns = int(self.options.listen_guard_s * 1e9)
@@ -548,6 +549,7 @@ class BenchNode:
         """What the bench saw and did (for the launcher's report)."""
         return {
             "send_interval_us": self.send_timing,
+            "realtime_granted": self.realtime_granted,
             "steps": self.step,
             "bench_time_s": self.step * self.period,
             "clock": self.clock.name,

@@ -206,6 +206,7 @@ class ControlNode:
         self.arm_notes: list[dict] = []
         self.trajectory = getattr(controller, "trajectory", None)
         self.error: str | None = None
+        self.realtime_granted: dict | None = None
         self._hb_counter = 0
         self._cmd_counter = 0
         self._em_counter = 0
@@ -608,6 +609,7 @@ class ControlNode:
             timing = summarize(load(self.options.jitter_path), self.period_s, self.lockstep)
         return {
             "cycles": self.cycles,
+            "realtime_granted": self.realtime_granted,
             "clock": self.clock.name,
             "state": self.supervisor.state.name,
             "supervisor": self.supervisor.summary(),

@@ -432,12 +432,13 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     common = {"interface": plan.interface, "channel": plan.channel, "clock": clock}
     bench_args = dict(common, record=run_dir / "bench.npy", summary=run_dir / "bench.json",
                       scenario=list(scenarios), fault=list(faults), bench_config=bench_config,
-                      run_config=run_config, rt=rt, record_seconds=duration + 30.0)
+                      run_config=run_config, rt=rt, record_seconds=duration + 30.0,
+                      cpu=0 if rt and (os.cpu_count() or 1) >= 2 else None)
     control_args = dict(common, test=test, diff=diff, duration=duration,
                         jitter=run_dir / "jitter.npy", signals=run_dir / "control.npy",
                         summary=run_dir / "control.json", controller_config=controller_config,
                         bench_config=bench_config, run_config=run_config, recovery=recovery,
-                        rt=rt)
+                        rt=rt, cpu=1 if rt and (os.cpu_count() or 1) >= 2 else None)
     log_path = run_dir / f"frames.{log_format}"
     log_bus = buses.open_bus(plan, receive_buffer_bytes=1 << 22)
     _raise_udp_buffer(log_bus)

@@ -34,9 +34,11 @@ import click
 @click.option("--record-seconds", type=click.FloatRange(min=1.0), default=600.0,
               show_default=True, help="Length of the --record ring [s of bench time].")
 @click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO, locked memory, frozen GC.")
+@click.option("--cpu", type=click.IntRange(min=0), default=None,
+              help="With --rt: pin the process to this CPU.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(interface, channel, clock, duration, scenario, fault, bench_config, run_config,
-            valve_timeout, record, summary, record_seconds, rt, as_json):
+            valve_timeout, record, summary, record_seconds, rt, cpu, as_json):
     """Run the simulated bench (cylinder, servovalve, sensors) on a CAN bus.
 
     Every period it sends EncoderPosition and ChamberPressures frames, applies the newest valid
@@ -66,13 +68,14 @@ def command(interface, channel, clock, duration, scenario, fault, bench_config, 
         raise click.UsageError("the virtual bus connects one process only: use `hil run`, "
                                "which runs both nodes in one process on it")
     bus = buses.open_bus(plan, receive_buffer_bytes=1 << 20)
-    granted = apply_realtime() if rt else None
+    granted = apply_realtime(cpus={cpu} if cpu is not None else None) if rt else None
     opts = BenchOptions(valve_timeout_s=valve_timeout or settings["bench"]["valve_timeout_s"],
                         heartbeat_period_s=settings["bench"]["heartbeat_period_s"],
                         duration_s=duration, record_path=record, summary_path=summary,
                         capacity=int(record_seconds / params.period) + 16)
     clk = make_clock(clock, params.period, **({"spin_s": 0.0} if clock == "realtime" else {}))
     node = BenchNode(bus, codecs, params, clk, scen, opts)
+    node.realtime_granted = granted
     install_stop_handlers(node.stop_event)
     try:
         result = node.run()

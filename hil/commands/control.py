@@ -38,9 +38,14 @@ import click
               help="Write the summary here (.json).")
 @click.option("--rt", is_flag=True, help="Ask for SCHED_FIFO 80, locked memory, frozen GC; "
               "reports what was granted.")
+@click.option("--cpu", type=click.IntRange(min=0), default=None,
+              help="With --rt: pin the process to this CPU.")
+@click.option("--kernel-filters", is_flag=True, help="Receive only the DBC's Controller frames "
+              "(socketcan filters in the kernel; other IDs are then not even counted).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmware, recovery,
-            controller_config, bench_config, run_config, jitter, signals, summary, rt, as_json):
+            controller_config, bench_config, run_config, jitter, signals, summary, rt, cpu,
+            kernel_filters, as_json):
     """Run the controller: N2OD differentiator + backstepping at 1 kHz over CAN.
 
     It reads EncoderPosition/ChamberPressures (E2E-checked: corrupted, repeated, stale, wrong
@@ -69,16 +74,19 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     if physical and not arm:
         click.echo("physical interface: starting DISARMED (0 V, heartbeat sent); pass --arm "
                    "to arm after the plausibility checks", err=True)
-    bus = buses.open_bus(plan, receive_buffer_bytes=1 << 20)
-    granted = apply_realtime() if rt else None
+    codecs = load_codecs()
+    filters = buses.can_filters_for(codecs.received_by("Controller")) if kernel_filters else None
+    bus = buses.open_bus(plan, can_filters=filters, receive_buffer_bytes=1 << 20)
+    granted = apply_realtime(cpus={cpu} if cpu is not None else None) if rt else None
     node = control_node_from_settings(
-        bus, codecs := load_codecs(), controller, settings, clock, params.period,
+        bus, codecs, controller, settings, clock, params.period,
         duration if duration is not None else scenario.duration, jitter, signals, summary,
         recovery or (settings["watchdog"]["recovery"] if physical
                      else settings["run"]["simulator_recovery"]),
         physical=physical, arm=(arm or not physical), firmware=firmware)
     if physical and not arm:
         node.options.arm_timeout_s = None
+    node.realtime_granted = granted
 
     def stop(signum, frame):
         node.stop_event.set()

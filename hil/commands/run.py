@@ -106,6 +106,12 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     else:
         click.echo("machine baseline: cyclictest not installed (apt-get install rt-tests)"
                    if s["run"]["clock"] == "realtime" else "machine baseline: n/a (lockstep)")
+    for node in ("control", "bench"):
+        granted = (s.get(node) or {}).get("realtime_granted")
+        if granted:
+            click.echo(f"--rt {node}: " + ", ".join(
+                f"{k} {'granted' if v['granted'] else 'refused'} ({v['detail']})"
+                for k, v in granted.items()))
     rej = {k: v for k, v in (c.get("rejects_by_reason") or {}).items() if v}
     click.echo(f"controller frames rejected: {rej or 'none'}; bench valve-command rejects: "
                f"{ {k: v for k, v in (b.get('valve_command_frames') or {}).items() if v and k != 'accepted'} or 'none'}")
