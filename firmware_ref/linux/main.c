@@ -237,6 +237,7 @@ typedef struct {
     uint32_t late_cycles, send_errors, unknown;
     int prs_trigger;         /* lockstep: a pressure frame arrived (1), repeated (2) */
     int last_prs_raw;        /* lockstep: raw counter of the last trigger, -1 none */
+    uint32_t stalls, consecutive_stalls; /* lockstep: 2 s waits without a trigger */
 } ctl_t;
 
 static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
@@ -344,7 +345,9 @@ static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
 }
 
 /* Lockstep: wait for the next pressure trigger frame; returns the ticks to advance (0: a
- * repeated trigger, answer without advancing), 1 after 2 s without one (a stall). */
+ * repeated trigger, answer without advancing), 1 after 2 s without one (a stall), -1 after
+ * MAX_STALLS stalls in a row (the bench is gone: give up). */
+#define MAX_STALLS 5
 static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
 {
     const int64_t deadline = mono_ns() + 2000000000;
@@ -356,7 +359,8 @@ static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
         struct can_frame fr;
         const int64_t left = deadline - mono_ns();
         if (left <= 0) {
-            return 1;
+            c->stalls++;
+            return ++c->consecutive_stalls >= MAX_STALLS ? -1 : 1;
         }
         if (poll(&pfd, 1, (int)(left / 1000000) + 1) <= 0) {
             continue;
@@ -365,6 +369,7 @@ static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
             handle(c, &fr, next_ns, cycle);
             if (c->prs_trigger != 0) {
                 int advance = 1;
+                c->consecutive_stalls = 0;
                 if (c->prs_trigger == 2) {
                     return 0;
                 }
@@ -394,6 +399,7 @@ static int run_can(const options_t *o, hilfw_params *p)
     const uint8_t flags = (uint8_t)(HILFW_CTRL_FLAG_FIRMWARE | (o->lockstep ? HILFW_CTRL_FLAG_LOCKSTEP : 0));
     struct timespec next;
     int64_t t0, wake = 0, cycle = 0, tick = 0;
+    int status = 0;
     uint8_t enc_echo = 0;
     c.sock = open_can(o->interface);
     if (c.sock < 0) {
@@ -429,6 +435,12 @@ static int run_can(const options_t *o, hilfw_params *p)
         if (o->lockstep) {
             const int advance = wait_lockstep(&c, (tick + 1) * period_ns, cycle);
             if (stop_requested) {
+                break;
+            }
+            if (advance < 0) {
+                fprintf(stderr, "lockstep: no ChamberPressures frame for %d s: the bench is not "
+                                "running (stopping)\n", 2 * MAX_STALLS);
+                status = 1;
                 break;
             }
             if (advance == 0) {
@@ -469,6 +481,7 @@ static int run_can(const options_t *o, hilfw_params *p)
         if (c.node.sup.state == HILFW_STATE_INIT && wake - t0 > arm_timeout_ns) {
             fprintf(stderr, "not armed within %.3g s: %s\n", o->arm_timeout_s,
                     o->arm == 0 ? "arming not requested" : "no plausible sensor frames");
+            status = o->arm == 0 ? 0 : 1;
             break;
         }
         if (duration_ns > 0 && c.node.arm_ns >= 0 &&
@@ -481,15 +494,18 @@ static int run_can(const options_t *o, hilfw_params *p)
     heartbeat(&c, wake, 1, flags);
     if (!o->quiet) {
         fprintf(stderr,
-                "cycles %lld, state %d, last fault %d, late cycles %u, send errors %u\n"
+                "cycles %lld, state %d, last fault %d (detail %u), faults %u, late cycles %u, "
+                "send errors %u, lockstep stalls %u\n"
                 "encoder frames accepted %u rejected %u lost %u; pressure accepted %u "
-                "rejected %u; unknown %u\n",
-                (long long)cycle, (int)c.node.sup.state, (int)c.node.sup.fault, c.late_cycles,
-                c.send_errors, c.enc.counts[0], hilfw_guard_rejected(&c.enc), c.enc.lost,
-                c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.unknown);
+                "rejected %u; bench heartbeats %u; unknown %u\n",
+                (long long)cycle, (int)c.node.sup.state, (int)c.node.sup.fault,
+                (unsigned)c.node.sup.detail, c.node.ctl.fault_count, c.late_cycles,
+                c.send_errors, c.stalls, c.enc.counts[0], hilfw_guard_rejected(&c.enc),
+                c.enc.lost, c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.hb.counts[0],
+                c.unknown);
     }
     close(c.sock);
-    return 0;
+    return status;
 }
 
 int main(int argc, char **argv)
