@@ -479,7 +479,9 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
             baseline = _baseline(duration)
         limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
         stop_requested = _install_stop_handlers()
-        _wait_controller(procs, threads, limit, duration, echo, stop_requested)
+        problem = _wait_controller(procs, threads, limit, duration, echo, stop_requested)
+        if problem:
+            record["problem"] = problem
         if stop_requested.is_set():
             echo("stop requested (SIGINT/SIGTERM): stopping the controller, then the bench")
             record["stopped_by_signal"] = True
@@ -533,26 +535,40 @@ def _install_stop_handlers() -> threading.Event:
 
 
 def _wait_controller(procs, threads, limit: float, duration: float, echo,
-                     stop_requested: threading.Event) -> None:
-    """Wait for the controller to finish its run (it stops itself), with a progress bar."""
+                     stop_requested: threading.Event) -> str | None:
+    """Wait for the controller to finish its run (it stops itself), with a progress bar.
+
+    Returns:
+        None, or why the wait ended early: a node that died, or the time limit.
+    """
     import click
 
     deadline = time.monotonic() + limit
-    controller_alive = (lambda: procs[1].poll() is None) if procs else \
-        (lambda: threads[1].is_alive())
+    if procs:
+        alive = {"bench": lambda: procs[0].poll() is None,
+                 "controller": lambda: procs[1].poll() is None}
+    else:
+        alive = {"bench": threads[0].is_alive, "controller": threads[1].is_alive}
+    problem = None
     with click.progressbar(length=int(duration * 10), label="running", file=sys.stderr) as bar:
         t0 = time.monotonic()
         shown = 0
-        while controller_alive() and not stop_requested.is_set():
-            if time.monotonic() > deadline:
-                echo("the controller did not stop in time: stopping it")
+        while alive["controller"]() and not stop_requested.is_set():
+            if not alive["bench"]():
+                problem = "the bench node ended before the controller"
                 break
-            time.sleep(0.1)
+            if time.monotonic() > deadline:
+                problem = "the controller did not stop in time"
+                break
+            time.sleep(0.05)
             now = min(int((time.monotonic() - t0) * 10), int(duration * 10))
             if now > shown:
                 bar.update(now - shown)
                 shown = now
         bar.update(int(duration * 10) - shown)
+    if problem:
+        echo(problem + ": stopping the run")
+    return problem
 
 
 def _in_process_nodes(plan, codecs, bench_params, controller, scenario, settings, clock_name,
@@ -627,10 +643,20 @@ def _summarize_run(run_dir: Path, record: dict, scenario, controller, baseline_p
         summary["errors"] = {"error": str(exc)}
     summary["baseline"] = _baseline_result(baseline_proc)
     summary["exit_codes"] = [p.returncode for p in procs]
+    failures = []
     for kind, p in zip(("bench", "control"), procs):
         if p.returncode not in (0, None):
             text = (run_dir / f"{kind}.out").read_text(errors="replace")[-2000:]
             summary[kind]["process_output"] = text
+            how = (f"killed by signal {-p.returncode}" if p.returncode < 0
+                   else f"exit code {p.returncode}")
+            failures.append(f"{kind} process failed ({how})")
+    for kind in ("bench", "control"):
+        if "missing: the" in str(summary[kind].get("error", "")):
+            failures.append(summary[kind]["error"])
+    if record.get("problem"):
+        failures.append(record["problem"])
+    summary["failures"] = failures
     files = {"frames": str(log_path), "jitter": str(run_dir / "jitter.npy"),
              "signals": str(run_dir / "control.npy"), "bench_truth": str(run_dir / "bench.npy")}
     if csv and (run_dir / "jitter.npy").exists():

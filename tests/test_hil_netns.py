@@ -109,3 +109,47 @@ def test_sigterm_mid_run_leaves_complete_logs_and_zero_volts(tmp_path):
     voltage, enable, _echo, _counter = _valve_commands(out / "frames.log")[-1]
     assert voltage == 0.0 and enable == 0
     assert summary["bench"]["last_command_v"] == 0.0 and summary["bench"]["last_enable"] == 0
+
+
+def _child_with(parent: int, word: str) -> int | None:
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                argv = fh.read().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and word.encode() in argv:
+            return int(entry)
+    return None
+
+
+def test_bench_killed_mid_run_controller_goes_safe_and_run_fails(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=_env())
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "control.npy").exists():
+            time.sleep(0.1)
+        time.sleep(1.5)
+        bench = _child_with(proc.pid, "bench")
+        assert bench is not None, "bench process not found"
+        os.kill(bench, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, stderr[-2000:]
+    summary = json.loads(stdout)
+    assert any("bench process failed (killed by signal 9)" in f for f in summary["failures"])
+    control = summary["control"]
+    faults = [e["fault"] for e in control["supervisor"]["events"] if e["to"] == "FAULT"]
+    assert "ENCODER_TIMEOUT" in faults
+    assert control["last_command_v"] == 0.0 and control["last_enable"] == 0
+    assert len(jitter.load(out / "jitter.npy")) == control["cycles"]

@@ -66,8 +66,11 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
                      controller_config=controller_config, bench_config=bench_config, plan=plan,
                      echo=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
     s = result.summary
+    failures = s.get("failures") or []
     if as_json:
         click.echo(json.dumps(s, indent=2, default=str))
+        if failures:
+            raise SystemExit(1)
         return
     e = s.get("errors", {})
     c = s.get("control", {})
@@ -139,3 +142,5 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     for node in ("control", "bench"):
         if s.get(node, {}).get("error"):
             click.echo(f"{node} error: {s[node]['error']}")
+    if failures:
+        raise click.ClickException("the run did not end cleanly: " + "; ".join(failures))
