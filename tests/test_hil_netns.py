@@ -153,3 +153,9 @@ def test_bench_killed_mid_run_controller_goes_safe_and_run_fails(tmp_path):
     assert "ENCODER_TIMEOUT" in faults
     assert control["last_command_v"] == 0.0 and control["last_enable"] == 0
     assert len(jitter.load(out / "jitter.npy")) == control["cycles"]
+    # What an outside tool sees: cantools decodes the controller's emergency frame from the log.
+    emergencies = [CODECS.database.decode_message(m.arbitration_id, bytes(m.data))
+                   for m in can.LogReader(str(out / "frames.log"))
+                   if m.arbitration_id == CODECS.controller_emergency.frame_id]
+    assert emergencies and str(emergencies[0]["FaultCode"]) == "ENCODER_TIMEOUT"
+    assert str(emergencies[0]["State"]) == "FAULT"
