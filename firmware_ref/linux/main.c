@@ -238,6 +238,8 @@ typedef struct {
     int prs_trigger;         /* lockstep: a pressure frame arrived (1), repeated (2) */
     int last_prs_raw;        /* lockstep: raw counter of the last trigger, -1 none */
     uint32_t stalls, consecutive_stalls; /* lockstep: 2 s waits without a trigger */
+    int64_t start_timeout_ns; /* lockstep: wall time to wait for the bench's first frame */
+    uint8_t flags;            /* heartbeat flags */
 } ctl_t;
 
 static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
@@ -350,15 +352,33 @@ static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
 #define MAX_STALLS 5
 static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
 {
-    const int64_t deadline = mono_ns() + 2000000000;
+    /* Before the bench's first frame: a heartbeat every 100 ms of wall time (the lockstep bench
+     * starts when it sees one) for up to start_timeout_ns; afterwards 2 s stalls. */
+    const int starting = c->last_prs_raw < 0;
+    const int64_t deadline = mono_ns() + (starting ? c->start_timeout_ns : 2000000000);
+    int64_t next_hb = 0;
     struct pollfd pfd;
     pfd.fd = c->sock;
     pfd.events = POLLIN;
     c->prs_trigger = 0;
     while (!stop_requested) {
         struct can_frame fr;
-        const int64_t left = deadline - mono_ns();
-        if (left <= 0) {
+        const int64_t now = mono_ns();
+        int64_t left = deadline - now;
+        if (starting && left > 0) {
+            if (now >= next_hb) {
+                heartbeat(c, next_ns - 1000000, 1, c->flags);
+                next_hb = now + 100000000;
+            }
+            left = next_hb - now < left ? next_hb - now : left;
+            if (left <= 0) {
+                left = 1;
+            }
+        }
+        if (deadline - now <= 0) {
+            if (starting) {
+                return -1;
+            }
             c->stalls++;
             return ++c->consecutive_stalls >= MAX_STALLS ? -1 : 1;
         }
@@ -416,6 +436,8 @@ static int run_can(const options_t *o, hilfw_params *p)
     c.last_hb_state = -1;
     c.last_prs_raw = -1;
     c.last_hb_ns = -1000000000000LL;
+    c.start_timeout_ns = arm_timeout_ns;
+    c.flags = flags;
     if (o->fifo_priority > 0) {
         struct sched_param sp;
         sp.sched_priority = o->fifo_priority;
@@ -438,8 +460,14 @@ static int run_can(const options_t *o, hilfw_params *p)
                 break;
             }
             if (advance < 0) {
-                fprintf(stderr, "lockstep: no ChamberPressures frame for %d s: the bench is not "
-                                "running (stopping)\n", 2 * MAX_STALLS);
+                if (c.last_prs_raw < 0) {
+                    fprintf(stderr, "lockstep: no ChamberPressures frame within %.3g s of start: "
+                                    "is `hil bench --clock lockstep` running? (stopping)\n",
+                            o->arm_timeout_s);
+                } else {
+                    fprintf(stderr, "lockstep: no ChamberPressures frame for %d s: the bench "
+                                    "stopped (stopping)\n", 2 * MAX_STALLS);
+                }
                 status = 1;
                 break;
             }
