@@ -266,10 +266,6 @@ def parse_fault_flag(text: str, index: int = 1) -> Fault:
 # At run time
 # ---------------------------------------------------------------------------------------------
 
-#: What :meth:`FaultInjector.tx_plan` says to do with one outgoing frame.
-TX_SEND, TX_DROP = 0, 1
-
-
 class TX:
     """Plan for one frame (reused object, no allocation): ``drop``, ``delay_steps``, ``copies``,
     ``corrupt`` (a mode name or "")."""
@@ -313,7 +309,6 @@ class FaultInjector:
         self._plan = TX()
         self._frozen_position = math.nan
         self.t = 0.0
-        self.counts = {f.describe(): 0 for f in self.faults}
         self._names = [f.describe() for f in self.faults]
         self._index = {id(f): i for i, f in enumerate(self.faults)}
         self._hits = [0] * len(self.faults)

@@ -29,12 +29,11 @@ duplicates change how many commands are awaited, never the timing.
 from __future__ import annotations
 
 import json
-import math
 import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import can

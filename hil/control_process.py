@@ -32,7 +32,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.frames import ACCEPTED, Dispatcher, FrameCodecs, FrameGuard
+from hil.frames import Dispatcher, FrameCodecs, FrameGuard
 from hil.rt.clocks import Clock
 from hil.rt.jitter import JitterLog, summarize
 from hil.rt.mapped import MappedRecords

@@ -450,6 +450,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     threads: list[threading.Thread] = []
     nodes = []
     t_start = time.monotonic()
+    stop_requested = _install_stop_handlers()
     try:
         if plan.single_process:
             bench_node, control_node, bus_pair = _in_process_nodes(
@@ -469,16 +470,20 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                     procs.append(subprocess.Popen(_node_argv(kind, args), cwd=str(ROOT),
                                                   env=env, stdout=out,
                                                   stderr=subprocess.STDOUT))
-        if not hb.event.wait(timeout=20.0):
+        hb_deadline = time.monotonic() + 20.0
+        while not hb.event.wait(0.1):
             dead = [p.returncode for p in procs if p.poll() is not None]
-            raise UserInputError(f"the nodes did not both send a heartbeat within 20 s "
-                                 f"(seen: {hb.seen}; exited: {dead})")
+            if stop_requested.is_set():
+                raise UserInputError("stopped (SIGINT/SIGTERM) before both nodes were up")
+            if dead or time.monotonic() > hb_deadline:
+                raise UserInputError(f"the nodes did not both send a heartbeat (seen: "
+                                     f"{hb.seen}; exit codes of ended nodes: {dead}; their "
+                                     f"output is in {run_dir}/bench.out, control.out)")
         echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
              f"{duration:g} s ({clock} clock)")
         if clock == "realtime":
             baseline = _baseline(duration)
         limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
-        stop_requested = _install_stop_handlers()
         problem = _wait_controller(procs, threads, limit, duration, echo, stop_requested)
         if problem:
             record["problem"] = problem
@@ -576,9 +581,7 @@ def _in_process_nodes(plan, codecs, bench_params, controller, scenario, settings
     from bench_sim.faults import Scenario, load_scenario, parse_fault_flag
     from bench_sim.process import BenchNode, BenchOptions
     from hil import buses
-    from hil.control_process import ControlNode, ControlOptions
     from hil.rt.clocks import make_clock
-    from hil.rt.states import Supervisor
 
     scen = Scenario()
     for s in scenarios:
