@@ -108,7 +108,7 @@ ip link set lo up
 for i in @INTERFACES@; do
     ip link add dev $i type vcan && ip link set $i up || echo "vcan_vm: cannot create $i"
 done
-mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000 host /host || echo "vcan_vm: 9p mount failed"
+mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000,cache=loose host /host || echo "vcan_vm: 9p mount failed"
 mount -t proc proc /host/proc
 mount -t sysfs sys /host/sys
 mount -t devtmpfs dev /host/dev

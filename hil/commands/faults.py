@@ -19,8 +19,11 @@ import click
               help="python-can interface for every run (default: what `hil run` chooses).")
 @click.option("--channel", "-c", default=None, help="python-can channel.")
 @click.option("--markdown", is_flag=True, help="Print the table as Markdown (for docs/faults.md).")
+@click.option("--write-doc", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Replace the table between the faults-table markers of this Markdown file "
+                   "(docs/faults.md) with the table of this run.")
 @click.option("--json", "as_json", is_flag=True, help="Print the rows as JSON.")
-def command(only, list_cases, out, interface, channel, markdown, as_json):
+def command(only, list_cases, out, interface, channel, markdown, write_doc, as_json):
     """Inject every fault of the matrix into a real `hil run` and measure the reaction.
 
     Each case is one run of the bench and the controller as two processes on the CAN bus `hil
@@ -39,12 +42,14 @@ def command(only, list_cases, out, interface, channel, markdown, as_json):
             click.echo(f"{case.name:22} {case.injected} -> {case.expected}")
         return
     from hil.errors import UserInputError
-    from hil.fault_matrix import case_names
+    from hil.fault_matrix import DOC_START, case_names
 
     unknown = [n for n in only if n not in case_names()]
     if unknown:  # before anything starts (and before re-executing in a namespace)
         raise UserInputError(f"--only: unknown case(s) {', '.join(unknown)}; cases: "
                              + ", ".join(case_names()))
+    if write_doc is not None and DOC_START not in Path(write_doc).read_text(errors="replace"):
+        raise UserInputError(f"{write_doc}: no '{DOC_START}' marker to put the table after")
     plan = buses.select_bus(interface, channel)
     if plan.needs_netns:
         # Rogue nodes run in this process: it must share the namespace with the runs.
@@ -64,6 +69,9 @@ def command(only, list_cases, out, interface, channel, markdown, as_json):
             bar.update(1, case)
         rows = run_matrix(out, only or None, interface=interface, channel=channel,
                           progress=progress)
+    if write_doc is not None:
+        from hil.fault_matrix import write_doc_table
+        write_doc_table(write_doc, rows, plan.describe(), " ".join(["hil faults", *sys.argv[2:]]))
     if as_json:
         click.echo(json.dumps({"bus": plan.as_dict(), "out": str(out), "rows": rows},
                               indent=2, default=str))
