@@ -42,10 +42,14 @@ from hil.errors import UserInputError
 from hil.paths import CONFIGS, ROOT
 from hil.rt.states import WATCHDOG_SCHEMA, WatchdogConfig
 
-__all__ = ["RUN_SCHEMA", "load_run_settings", "run_hil", "analyse", "plot_run", "RunResult",
+__all__ = ["RunError", "RUN_SCHEMA", "load_run_settings", "run_hil", "analyse", "plot_run", "RunResult",
            "build_controller", "DEFAULT_RUN_CONFIG"]
 
 DEFAULT_RUN_CONFIG = CONFIGS / "run.toml"
+
+
+class RunError(RuntimeError):
+    """The run could not be carried out (a node did not start); not a user-input problem."""
 
 RUN_SCHEMA = {
     "watchdog": WATCHDOG_SCHEMA,
@@ -474,9 +478,9 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         while not hb.event.wait(0.1):
             dead = [p.returncode for p in procs if p.poll() is not None]
             if stop_requested.is_set():
-                raise UserInputError("stopped (SIGINT/SIGTERM) before both nodes were up")
+                raise RunError("stopped (SIGINT/SIGTERM) before both nodes were up")
             if dead or time.monotonic() > hb_deadline:
-                raise UserInputError(f"the nodes did not both send a heartbeat (seen: "
+                raise RunError(f"the nodes did not both send a heartbeat (seen: "
                                      f"{hb.seen}; exit codes of ended nodes: {dead}; their "
                                      f"output is in {run_dir}/bench.out, control.out)")
         echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "

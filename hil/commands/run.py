@@ -52,7 +52,7 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     PNG summary and the configs used.
     """
     from hil import buses
-    from hil.launcher import run_hil, validate_inputs
+    from hil.launcher import RunError, run_hil, validate_inputs
 
     validate_inputs(test=test, diff=diff, scenarios=scenario, faults=fault, run_config=run_config,
                     controller_config=controller_config, bench_config=bench_config)
@@ -60,11 +60,20 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     if plan.needs_netns:
         click.echo(plan.message, err=True)
         buses.reexec_in_netns()  # never returns
-    result = run_hil(test=test, diff=diff, duration=duration, interface=interface,
-                     channel=channel, clock=clock, scenarios=scenario, faults=fault, out_dir=out,
-                     log_format=log_format, csv=csv, rt=rt, run_config=run_config,
-                     controller_config=controller_config, bench_config=bench_config, plan=plan,
-                     echo=(lambda m: click.echo(m, err=True)) if as_json else click.echo)
+    echo = (lambda m: click.echo(m, err=True)) if as_json else click.echo
+    try:
+        result = run_hil(test=test, diff=diff, duration=duration, interface=interface,
+                         channel=channel, clock=clock, scenarios=scenario, faults=fault,
+                         out_dir=out, log_format=log_format, csv=csv, rt=rt,
+                         run_config=run_config, controller_config=controller_config,
+                         bench_config=bench_config, plan=plan, echo=echo)
+    except RunError as exc:
+        raise click.ClickException(str(exc)) from None
+    _print(result, as_json)
+
+
+def _print(result, as_json: bool) -> None:
+    """The run's summary, as text or JSON; exit 1 if the run did not end cleanly."""
     s = result.summary
     failures = s.get("failures") or []
     if as_json:
