@@ -324,7 +324,13 @@ class FirmwareDifferentiator:
         state = _opaque(lib.hilfw_diff_sizeof())
         _init_diff(lib, state, diff)
         lead = float(diff.lead)
-        return cls(state, lib, diff.name, int(lib.hilfw_diff_get_order(state)), lead)
+        out = cls(state, lib, diff.name, int(lib.hilfw_diff_get_order(state)), lead)
+        out._settings = {**diff.settings(), "firmware": precision}
+        return out
+
+    def settings(self) -> dict:
+        """The Python differentiator's settings, plus ``firmware``: the library's precision."""
+        return dict(getattr(self, "_settings", {"name": self.name}))
 
     def reset(self) -> None:
         """Start again (the next sample initialises the estimate of f)."""
