@@ -166,6 +166,7 @@ class BenchNode:
         self.command_echo = -1
         self._cmd_seen_step = -1
         self.watchdog_tripped = True
+        self._stale = True
         self.watchdog_events: list[dict] = []
         self.controller_state = -1
         self.controller_fault = 0
@@ -267,18 +268,27 @@ class BenchNode:
 
     # -- the valve-command watchdog ---------------------------------------------------------
     def _valve_voltage(self) -> float:
+        """The command to apply now: 0 V when the watchdog is tripped (stale or disabled)."""
         age_steps = self.step - self._cmd_seen_step if self._cmd_seen_step >= 0 else 10 ** 9
         stale = age_steps * self.period >= self.options.valve_timeout_s - 1e-12
+        if stale != self._stale and self._cmd_seen_step >= 0:
+            # Timeouts are events on their own, even while the controller already said
+            # Enable = 0: a controller that dies in FAULT is still a lost controller.
+            self.watchdog_events.append({
+                "t": self.step * self.period,
+                "event": "valve-command timeout" if stale else "valid commands again",
+                "reason": (f"no valid valve command for {age_steps * self.period * 1e3:.1f} ms"
+                           if stale else ""),
+                "last_command_t": self._cmd_seen_step * self.period})
+        self._stale = stale
         tripped = stale or not self.enable
-        if tripped != self.watchdog_tripped:
-            if self._cmd_seen_step >= 0:
-                self.watchdog_events.append({
-                    "t": self.step * self.period,
-                    "event": "spool centred" if tripped else "commands valid again",
-                    "reason": ("no valid valve command for "
-                               f"{age_steps * self.period * 1e3:.1f} ms" if stale else
-                               "Enable = 0" if tripped else "")})
-            self.watchdog_tripped = tripped
+        if tripped != self.watchdog_tripped and self._cmd_seen_step >= 0 and not stale:
+            self.watchdog_events.append({
+                "t": self.step * self.period,
+                "event": "spool centred" if tripped else "spool released",
+                "reason": "Enable = 0" if tripped else "Enable = 1",
+                "last_command_t": self._cmd_seen_step * self.period})
+        self.watchdog_tripped = tripped
         if tripped:
             return 0.0
         u = self.u_cmd

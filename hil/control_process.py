@@ -499,49 +499,52 @@ class ControlNode:
                     self._wait_fresh(wake + fresh_wait_ns)
                 rx_done = monotonic_ns()
             c0 = perf_ns()
+            # The cycle's time for the watchdog is its planned tick, not the actual wake-up:
+            # a late wake must not stretch a timeout (3 ms trips in exactly the third tick).
+            now = clock.planned_ns
             if self._enc_new:
                 self._enc_new = False
-                self.enc_seen_ns = wake
+                self.enc_seen_ns = now
                 fresh = 1
                 age = (time_ns() - int(self.enc_timestamp * 1e9)) if not lockstep else 0
             else:
                 fresh = 0
-                age = wake - self.enc_seen_ns if self.enc_seen_ns >= 0 else -1
+                age = now - self.enc_seen_ns if self.enc_seen_ns >= 0 else -1
             if self._prs_new:
                 self._prs_new = False
-                self.prs_seen_ns = wake
+                self.prs_seen_ns = now
             y, p1, p2 = self.y, self.p1, self.p2
             prev = sup.state
             if prev == State.INIT:
                 self._plausible_run = (self._plausible_run + 1
-                                       if fresh and self.prs_seen_ns == wake
+                                       if fresh and self.prs_seen_ns == now
                                        and self._plausible(y, p1, p2) else 0)
                 if opts.arm and self._plausible_run >= opts.arm_after:
-                    sup.arm(wake, cycle, "armed after plausible sensor frames")
-                elif arm_timeout_ns is not None and wake - t0 > arm_timeout_ns:
+                    sup.arm(now, cycle, "armed after plausible sensor frames")
+                elif arm_timeout_ns is not None and now - t0 > arm_timeout_ns:
                     self.error = ("not armed within the arming timeout: "
                                   + ("no plausible sensor frames" if opts.arm else
                                      "arming not requested (--arm)"))
                     break
             elif prev == State.FAULT and self.rearm_event.is_set():
                 self.rearm_event.clear()
-                sup.rearm(wake, cycle, "re-armed by the operator")
-            active = (sup.check(wake, cycle, self.enc_seen_ns, self.prs_seen_ns, y, p1, p2)
+                sup.rearm(now, cycle, "re-armed by the operator")
+            active = (sup.check(now, cycle, self.enc_seen_ns, self.prs_seen_ns, y, p1, p2)
                       if sup.state != State.INIT else False)
             if active and prev != State.RUN:
-                self._arm(wake, "armed")  # armed, re-armed or auto-recovered: (re)start reference
+                self._arm(now, "armed")  # armed, re-armed or auto-recovered: (re)start reference
             if active and soft is not None and (y > soft or y < -soft):
-                sup.trip(FaultCode.SOFT_LIMIT, wake, cycle, int(min(abs(y), 6.5) * 1e4),
+                sup.trip(FaultCode.SOFT_LIMIT, now, cycle, int(min(abs(y), 6.5) * 1e4),
                          f"position {y * 1e3:.2f} mm beyond the soft limit {soft * 1e3:.1f} mm")
                 active = False
             if active and hb_timeout_ns is not None and self.bench_hb_seen_ns >= 0 and \
-                    wake - self.bench_hb_seen_ns > hb_timeout_ns:
-                sup.trip(FaultCode.HEARTBEAT_LOST, wake, cycle,
-                         (wake - self.bench_hb_seen_ns) // 1_000_000, "bench heartbeat lost")
+                    now - self.bench_hb_seen_ns > hb_timeout_ns:
+                sup.trip(FaultCode.HEARTBEAT_LOST, now, cycle,
+                         (now - self.bench_hb_seen_ns) // 1_000_000, "bench heartbeat lost")
                 active = False
-            t_ref = (wake - self.arm_ns) * 1e-9 if active else math.nan
+            t_ref = (now - self.arm_ns) * 1e-9 if active else math.nan
             if active:
-                u = sup.output(ctrl.step(t_ref, y, p1, p2), wake, cycle)
+                u = sup.output(ctrl.step(t_ref, y, p1, p2), now, cycle)
             else:
                 u = 0.0
             enable = 1 if sup.active else 0
@@ -552,8 +555,8 @@ class ControlNode:
             c1 = perf_ns()
             late = (not lockstep) and send > clock.planned_ns + period_ns
             if not lockstep:
-                sup.deadline(wake, cycle, late)
-            self._heartbeat(wake)
+                sup.deadline(now, cycle, late)
+            self._heartbeat(now)
             if jitter is not None:
                 jitter.record(cycle, clock.tick, clock.planned_ns, wake, c1 - c0,
                               send if not lockstep else wake, age, self.enc_counter, skipped,
@@ -562,7 +565,7 @@ class ControlNode:
                 i = cycle % cap
                 rec["valid"][i] = 0
                 rec["cycle"][i] = cycle
-                rec["t"][i] = (wake - t0) * 1e-9
+                rec["t"][i] = (now - t0) * 1e-9
                 rec["t_ref"][i] = t_ref
                 rec["wall_ns"][i] = rx_done
                 rec["y_meas"][i] = y
@@ -582,7 +585,7 @@ class ControlNode:
             cycle += 1
             self.cycles = cycle
             if duration_ns is not None and self.first_arm_ns >= 0 and \
-                    wake - self.first_arm_ns >= duration_ns - period_ns // 2:
+                    now - self.first_arm_ns >= duration_ns - period_ns // 2:
                 break
 
     def _finish(self) -> None:

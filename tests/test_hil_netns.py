@@ -151,11 +151,52 @@ def test_bench_killed_mid_run_controller_goes_safe_and_run_fails(tmp_path):
     control = summary["control"]
     faults = [e["fault"] for e in control["supervisor"]["events"] if e["to"] == "FAULT"]
     assert "ENCODER_TIMEOUT" in faults
+    # Within 3 periods of the cycle that used the last encoder frame, in real time too.
+    sig = load_records(out / "control.npy")
+    # The last timeout is the kill's (a loaded machine may have stalled the bench before).
+    fault_cycle = [e["cycle"] for e in control["supervisor"]["events"]
+                   if e["fault"] == "ENCODER_TIMEOUT"][-1]
+    last_fresh = int(sig["cycle"][(sig["fresh"] == 1) & (sig["cycle"] < fault_cycle)][-1])
+    assert 1 <= fault_cycle - last_fresh <= 3
+    assert np.all(sig["u"][sig["cycle"] >= fault_cycle] == 0.0)
     assert control["last_command_v"] == 0.0 and control["last_enable"] == 0
     assert len(jitter.load(out / "jitter.npy")) == control["cycles"]
     # What an outside tool sees: cantools decodes the controller's emergency frame from the log.
     emergencies = [CODECS.database.decode_message(m.arbitration_id, bytes(m.data))
                    for m in can.LogReader(str(out / "frames.log"))
                    if m.arbitration_id == CODECS.controller_emergency.frame_id]
-    assert emergencies and str(emergencies[0]["FaultCode"]) == "ENCODER_TIMEOUT"
-    assert str(emergencies[0]["State"]) == "FAULT"
+    timeouts = [e for e in emergencies if str(e["FaultCode"]) == "ENCODER_TIMEOUT"]
+    assert timeouts and str(timeouts[-1]["State"]) == "FAULT" and timeouts[-1]["Detail"] >= 3000
+
+
+def test_controller_killed_mid_run_bench_centres_its_spool(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=_env())
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "control.npy").exists():
+            time.sleep(0.1)
+        time.sleep(1.5)
+        controller = _child_with(proc.pid, "control")
+        assert controller is not None, "controller process not found"
+        os.kill(controller, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, stderr[-2000:]
+    summary = json.loads(stdout)
+    assert any("control process failed (killed by signal 9)" in f for f in summary["failures"])
+    bench = summary["bench"]
+    timeouts = [w for w in bench["watchdog_events"] if "no valid" in w["reason"]]
+    assert timeouts  # the last one is the kill's (a loaded machine may have stalled before)
+    assert bench["watchdog_tripped_at_end"]
+    truth = load_records(out / "bench.npy")
+    centred_step = int(round(timeouts[-1]["t"] / 1e-3))
+    last_cmd_step = int(round(timeouts[-1]["last_command_t"] / 1e-3))
+    assert centred_step - last_cmd_step == 5  # the 5 ms valve timeout, in bench steps
+    assert np.all(truth["u"][truth["cycle"] >= centred_step] == 0.0)
+    assert truth["flags"][-1] & 0x01  # the heartbeat flag says so
