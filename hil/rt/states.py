@@ -203,13 +203,13 @@ class Supervisor:
         """Check the sensor-side triggers at the start of a cycle.
 
         Args:
-            now_ns: the cycle's wake time (ns, clock time base).
+            now_ns: the cycle's planned tick (ns, clock time base).
             cycle: cycle number.
-            encoder_rx_ns / pressure_rx_ns: wake time of the cycle that first saw the newest
+            encoder_rx_ns / pressure_rx_ns: planned tick of the cycle that first saw the newest
                 valid encoder / pressure frame (ns, same base); -1 if never. Ages are measured
                 from there, not from the frame's arrival, so the trip is exactly ``timeout`` after
                 the cycle that used the last frame (3 periods for 3 ms at 1 ms), whatever the
-                phase of the sender's clock; a stalled loop still sees the wall-time age.
+                phase of the sender's clock; skipped ticks still count as time.
             position: newest position (m). p1, p2: newest chamber pressures (Pa).
 
         Returns:
