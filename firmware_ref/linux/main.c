@@ -56,6 +56,8 @@ typedef struct {
     int lockstep;
     int arm;             /* -1: default (auto on vcan), 0: never, 1: arm */
     int quiet;
+    double phase_us;      /* realtime: ticks this long after the bench's early encoder frames; <0 off */
+    double fresh_wait_us; /* realtime: wait this long after the tick for this period's frames */
 } options_t;
 
 static void usage(FILE *out)
@@ -71,6 +73,10 @@ static void usage(FILE *out)
             "      --fifo PRIO       SCHED_FIFO priority 1..99 and mlockall (needs privileges)\n"
             "      --arm             arm once the sensor frames are plausible (default)\n"
             "      --no-arm          stay disarmed (INIT, 0 V) and only report\n"
+            "      --phase-us US     realtime: put the 1 ms ticks US after the bench's encoder\n"
+            "                        frames (default 50; -1: no phase lock)\n"
+            "      --fresh-wait-us US  realtime: wait up to US after a tick for that period's\n"
+            "                        frames before computing on older ones (default 400; 0: off)\n"
             "      --replay CSV      offline: rows t,y,p1,p2 -> u per row on stdout; no CAN\n"
             "  -q, --quiet           no summary on stderr\n"
             "  -h, --help            this help\n");
@@ -84,6 +90,7 @@ static int parse_args(int argc, char **argv, options_t *o)
         {"lockstep", no_argument, NULL, 'L'},      {"fifo", required_argument, NULL, 'F'},
         {"arm", no_argument, NULL, 'A'},           {"no-arm", no_argument, NULL, 'N'},
         {"replay", required_argument, NULL, 'R'},  {"quiet", no_argument, NULL, 'q'},
+        {"phase-us", required_argument, NULL, 'P'}, {"fresh-wait-us", required_argument, NULL, 'W'},
         {"help", no_argument, NULL, 'h'},          {NULL, 0, NULL, 0}};
     int ch;
     char *end;
@@ -91,6 +98,8 @@ static int parse_args(int argc, char **argv, options_t *o)
     o->interface = "vcan0";
     o->arm = -1;
     o->arm_timeout_s = 10.0;
+    o->phase_us = 50.0;
+    o->fresh_wait_us = 400.0;
     while ((ch = getopt_long(argc, argv, "p:i:d:qh", longs, NULL)) != -1) {
         switch (ch) {
         case 'p': o->params = optarg; break;
@@ -120,6 +129,22 @@ static int parse_args(int argc, char **argv, options_t *o)
         case 'A': o->arm = 1; break;
         case 'N': o->arm = 0; break;
         case 'R': o->replay = optarg; break;
+        case 'P':
+            o->phase_us = strtod(optarg, &end);
+            if (*end != '\0' || !(o->phase_us >= -1.0) || o->phase_us >= 1e6) {
+                fprintf(stderr, "--phase-us: expected microseconds >= 0 (or -1), got '%s'\n",
+                        optarg);
+                return -1;
+            }
+            break;
+        case 'W':
+            o->fresh_wait_us = strtod(optarg, &end);
+            if (*end != '\0' || !(o->fresh_wait_us >= 0.0) || o->fresh_wait_us >= 1e6) {
+                fprintf(stderr, "--fresh-wait-us: expected microseconds >= 0, got '%s'\n",
+                        optarg);
+                return -1;
+            }
+            break;
         case 'q': o->quiet = 1; break;
         case 'h': usage(stdout); exit(0);
         default: usage(stderr); return -1;
@@ -410,6 +435,92 @@ static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
     return 1;
 }
 
+static int64_t ts_ns(const struct timespec *ts)
+{
+    return (int64_t)ts->tv_sec * 1000000000 + ts->tv_nsec;
+}
+
+static struct timespec ns_ts(int64_t ns)
+{
+    struct timespec ts;
+    ts.tv_sec = (time_t)(ns / 1000000000);
+    ts.tv_nsec = (long)(ns % 1000000000);
+    return ts;
+}
+
+/* Realtime: after the tick, wait (bounded, until until_ns) for this period's encoder and
+ * pressure frames (ControlNode._wait_fresh). */
+static void wait_fresh(ctl_t *c, int64_t until_ns, int64_t cycle)
+{
+    struct pollfd pfd;
+    pfd.fd = c->sock;
+    pfd.events = POLLIN;
+    while (!(c->node.enc_new && c->node.prs_new)) {
+        const int64_t left = until_ns - mono_ns();
+        struct timespec tmo;
+        if (left <= 0) {
+            return;
+        }
+        tmo = ns_ts(left);
+        if (ppoll(&pfd, 1, &tmo, NULL) <= 0) {
+            return;
+        }
+        drain(c, until_ns, cycle);
+    }
+}
+
+static int cmp_i64(const void *a, const void *b)
+{
+    const int64_t x = *(const int64_t *)a, y = *(const int64_t *)b;
+    return x < y ? -1 : (x > y ? 1 : 0);
+}
+
+/* Realtime: the tick-0 time phase_ns after the bench's early encoder-frame arrivals
+ * (ControlNode._phase_lock): the arrival times of 40 frames modulo the period, their 10th
+ * percentile, plus phase_ns; the latest grid point not in the future. -1 if no frames came. */
+static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t timeout_ns)
+{
+    int64_t arrivals[40];
+    int n = 0, i;
+    const int64_t deadline = mono_ns() + timeout_ns;
+    int64_t ref, t0, now;
+    struct pollfd pfd;
+    pfd.fd = c->sock;
+    pfd.events = POLLIN;
+    drain(c, mono_ns(), 0); /* queued frames say nothing about the phase */
+    c->node.enc_new = false;
+    while (!stop_requested && n < 40 && mono_ns() < deadline) {
+        struct can_frame fr;
+        if (poll(&pfd, 1, 50) <= 0) {
+            continue;
+        }
+        now = mono_ns();
+        while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
+            handle(c, &fr, now, 0);
+        }
+        if (c->node.enc_new) {
+            arrivals[n++] = now; /* the socket was empty: this frame just arrived */
+        }
+        c->node.enc_new = false;
+    }
+    if (n == 0) {
+        return -1;
+    }
+    ref = arrivals[0];
+    for (i = 0; i < n; ++i) {
+        int64_t off = (arrivals[i] - ref + period_ns / 2) % period_ns;
+        if (off < 0) {
+            off += period_ns;
+        }
+        arrivals[i] = off - period_ns / 2;
+    }
+    qsort(arrivals, (size_t)n, sizeof arrivals[0], cmp_i64);
+    t0 = ref + arrivals[n / 10] + phase_ns;
+    now = mono_ns();
+    return now >= t0 ? t0 + ((now - t0) / period_ns) * period_ns
+                     : t0 - ((t0 - now + period_ns - 1) / period_ns) * period_ns;
+}
+
 static int run_can(const options_t *o, hilfw_params *p)
 {
     static ctl_t c; /* one instance; static keeps it off the stack and zeroed */
@@ -418,7 +529,8 @@ static int run_can(const options_t *o, hilfw_params *p)
     const int64_t arm_timeout_ns = (int64_t)(o->arm_timeout_s * 1e9);
     const uint8_t flags = (uint8_t)(HILFW_CTRL_FLAG_FIRMWARE | (o->lockstep ? HILFW_CTRL_FLAG_LOCKSTEP : 0));
     struct timespec next;
-    int64_t t0, wake = 0, cycle = 0, tick = 0;
+    int64_t t0, wake = 0, cycle = 0, tick = 0, first_arm_ns = -1;
+    const int64_t fresh_wait_ns = (int64_t)(o->fresh_wait_us * 1e3);
     int status = 0;
     uint8_t enc_echo = 0;
     c.sock = open_can(o->interface);
@@ -450,8 +562,15 @@ static int run_can(const options_t *o, hilfw_params *p)
         }
     }
     t0 = o->lockstep ? 0 : mono_ns();
+    if (!o->lockstep && o->phase_us >= 0.0) {
+        const int64_t grid = phase_lock(&c, period_ns, (int64_t)(o->phase_us * 1e3),
+                                        arm_timeout_ns);
+        if (grid >= 0) {
+            t0 = grid;
+        }
+    }
     heartbeat(&c, t0, 1, flags);
-    clock_gettime(CLOCK_MONOTONIC, &next);
+    next = ns_ts(t0);
     while (!stop_requested) {
         int64_t sent;
         if (o->lockstep) {
@@ -486,16 +605,24 @@ static int run_can(const options_t *o, hilfw_params *p)
             while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR &&
                    !stop_requested) {
             }
-            wake = mono_ns();
+            /* decisions on the planned tick, as ControlNode: a late wake-up must not stretch a
+             * timeout */
+            wake = ts_ns(&next);
             drain(&c, wake, cycle);
+            if (fresh_wait_ns > 0 && !(c.node.enc_new && c.node.prs_new)) {
+                wait_fresh(&c, wake + fresh_wait_ns, cycle);
+            }
         }
         if (c.enc.synced) {
             enc_echo = c.enc.last;
         }
         hilfw_node_cycle(&c.node, wake, cycle);
         send_command(&c, c.node.u, c.node.enable, enc_echo);
+        if (first_arm_ns < 0 && c.node.arm_ns >= 0) {
+            first_arm_ns = c.node.arm_ns;
+        }
         if (!o->lockstep) {
-            const int64_t planned = (int64_t)next.tv_sec * 1000000000 + next.tv_nsec;
+            const int64_t planned = ts_ns(&next);
             sent = mono_ns();
             if (sent > planned + period_ns) {
                 c.late_cycles++;
@@ -512,8 +639,8 @@ static int run_can(const options_t *o, hilfw_params *p)
             status = o->arm == 0 ? 0 : 1;
             break;
         }
-        if (duration_ns > 0 && c.node.arm_ns >= 0 &&
-            wake - c.node.arm_ns >= duration_ns - period_ns / 2) {
+        if (duration_ns > 0 && first_arm_ns >= 0 &&
+            wake - first_arm_ns >= duration_ns - period_ns / 2) {
             break;
         }
     }
