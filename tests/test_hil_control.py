@@ -1,5 +1,6 @@
 """The control node's safety behaviour: disarmed start, ramp-in, soft limits, the C firmware."""
 import threading
+import time
 
 import can
 import numpy as np
@@ -132,3 +133,51 @@ def test_launcher_single_process_virtual_fallback(tmp_path):
     n = sum(1 for m in can.LogReader(str(run_dir / "frames.log"))
             if m.arbitration_id == CODECS.valve_command.frame_id)
     assert n == s["control"]["commands_sent"]
+
+
+def test_latched_fault_is_rearmed_by_the_operator(tmp_path):
+    """recovery = latched: FAULT stays until rearm_event (SIGUSR1 in `hil control`)."""
+    from bench_sim.faults import Scenario, parse_fault_flag
+    from hil.rt.states import Supervisor, WatchdogConfig
+
+    bus_b = can.Bus(interface="virtual", channel="rearm" + str(tmp_path))
+    bus_c = can.Bus(interface="virtual", channel="rearm" + str(tmp_path))
+    bench = BenchNode(bus_b, CODECS, PARAMS, make_clock("lockstep", PARAMS.period),
+                      Scenario((parse_fault_flag(
+                          "drop,frame=EncoderPosition,start_s=0.3,duration_s=0.01"),)),
+                      BenchOptions())
+    node = ControlNode(bus_c, CODECS, Controller.from_config(CFG, PARAMS),
+                       make_clock("lockstep", 1e-3), Supervisor(WatchdogConfig(recovery="latched")),
+                       ControlOptions(duration_s=1.0, arm_after=1,
+                                      signals_path=tmp_path / "control.npy"))
+
+    def operator():  # re-arm once the FAULT has lasted a while
+        while node.supervisor.state != State.FAULT and th_b.is_alive():
+            time.sleep(0.001)
+        while node.cycles < 600 and th_b.is_alive():
+            time.sleep(0.001)
+        node.rearm_event.set()
+
+    th_b = threading.Thread(target=bench.run)
+    th_o = threading.Thread(target=operator)
+    th_b.start()
+    th_o.start()
+    try:
+        summary = node.run()
+    finally:
+        bench.stop_event.set()
+        th_b.join(timeout=20)
+        th_o.join(timeout=20)
+        bus_b.shutdown()
+        bus_c.shutdown()
+    events = summary["supervisor"]["events"]
+    assert [(e["from"], e["to"]) for e in events] == [
+        ("INIT", "RUN"), ("RUN", "FAULT"), ("FAULT", "RUN"), ("RUN", "STOPPED")]
+    assert events[1]["fault"] == "ENCODER_TIMEOUT"
+    assert events[2]["reason"] == "re-armed by the operator" and events[2]["cycle"] >= 600
+    control = load_records(tmp_path / "control.npy")
+    faulted = control[(control["cycle"] >= events[1]["cycle"]) &
+                      (control["cycle"] < events[2]["cycle"])]
+    assert np.all(faulted["u"] == 0.0) and np.all(faulted["state"] == State.FAULT)
+    rearmed = control[control["cycle"] == events[2]["cycle"]]
+    assert rearmed["t_ref"][0] == 0.0  # the reference restarts at the re-arm

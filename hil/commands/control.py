@@ -53,7 +53,9 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     heartbeat every 100 ms. States INIT -> RUN -> FAULT -> STOPPED: in every state but RUN the
     command is 0 V. On a physical interface it starts disarmed and needs --arm; then it checks
     the first frames, ramps in and honours the soft stroke limits. SIGINT/SIGTERM stop it
-    cleanly: the last command sent is 0 V and the logs are complete.
+    cleanly: the last command sent is 0 V and the logs are complete. With --recovery latched a
+    FAULT stays until re-armed: send SIGUSR1 (kill -USR1 <pid>) to re-arm (the reference then
+    restarts with a ramp-in from the measured position).
     """
     from hil import buses
     from hil.frames import load_codecs
@@ -91,8 +93,12 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     def stop(signum, frame):
         node.stop_event.set()
 
+    def rearm(signum, frame):
+        node.rearm_event.set()
+
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGUSR1, rearm)
     try:
         result = node.run()
     finally:
