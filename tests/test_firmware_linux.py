@@ -89,3 +89,26 @@ def test_clear_error_without_kernel_can(binary, tmp_path):
                           capture_output=True, text=True, timeout=10)
     assert proc.returncode == 1
     assert "this kernel has no CAN support" in proc.stderr
+
+
+def test_hil_firmware_params_command_writes_what_the_program_reads(binary, tmp_path):
+    from click.testing import CliRunner
+
+    from cli import cli
+
+    out = tmp_path / "p.txt"
+    runner = CliRunner()
+    result = runner.invoke(cli, ["firmware", "params", "--test", "2", "--diff", "2od",
+                                 "--recovery", "auto", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert "diff.kind = 2od" in text and "traj.amplitude = 0.05" in text
+    assert "watchdog.recovery = auto" in text and "node.soft_limit_m = 0.078" in text
+    csv = tmp_path / "in.csv"
+    csv.write_text("t,y,p1,p2\n0,0,1e7,1e7\n0.001,1e-5,1e7,1e7\n")
+    proc = subprocess.run([str(binary), "-p", str(out), "--replay", str(csv)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and len(proc.stdout.splitlines()) == 2, proc.stderr
+    bad = runner.invoke(cli, ["firmware", "params", "--test", "9"])
+    assert bad.exit_code == 2 and "unknown scenario" in bad.output
+    assert runner.invoke(cli, ["firmware", "--help"]).exit_code == 0

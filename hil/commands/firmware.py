@@ -1,0 +1,85 @@
+"""``hil firmware``: build the C reference firmware and write the settings of its Linux program."""
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+
+@click.group("firmware")
+def command() -> None:
+    """The C reference firmware (firmware_ref/): build it, write hilfw-controller's settings.
+
+    The same controller as `hil control`, in C99: run it in the loop from Python with
+    `hil control --firmware`, or on SocketCAN with firmware_ref/build/hilfw-controller
+    (see docs/firmware.md).
+    """
+
+
+@command.command("build")
+@click.option("--json", "as_json", is_flag=True, help="Print the built paths as JSON.")
+def build_cmd(as_json: bool) -> None:
+    """Build libhilfw.so, libhilfw_f32.so and hilfw-controller (make -C firmware_ref)."""
+    import subprocess
+
+    from hil.errors import UserInputError
+    from hil.firmware import build, controller_binary
+    from hil.paths import FIRMWARE
+
+    paths = {p: str(build(p, force=False)) for p in ("double", "single")}
+    proc = subprocess.run(["make", "-C", str(FIRMWARE), "linux"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise UserInputError(f"make -C {FIRMWARE} linux failed:\n{proc.stdout[-2000:]}"
+                             f"{proc.stderr[-2000:]}")
+    paths["linux"] = str(controller_binary())
+    if as_json:
+        click.echo(json.dumps(paths, indent=2))
+    else:
+        for name, path in paths.items():
+            click.echo(f"{name:7s} {path}")
+
+
+@command.command("params")
+@click.option("--out", "out", type=click.Path(dir_okay=False, writable=True), default="-",
+              show_default=True, help="Settings file to write ('-': standard output).")
+@click.option("--test", default=None, help="Scenario: 1, 2 or a [scenarios.*] name of "
+              "controller.toml (default: its choice).")
+@click.option("--diff", default=None, help="Differentiator: n2od (default), 2od or levant.")
+@click.option("--controller-config", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Controller config (default configs/controller.toml).")
+@click.option("--bench-config", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Bench parameters, the law's nominal model (default configs/bench.toml).")
+@click.option("--run-config", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="HIL settings: watchdog and node options (default configs/run.toml).")
+@click.option("--recovery", type=click.Choice(["latched", "auto"]), default=None,
+              help="How FAULT is left (default from the run config).")
+def params_cmd(out, test, diff, controller_config, bench_config, run_config, recovery) -> None:
+    """Write the settings file of hilfw-controller from the Python configs.
+
+    Example: hil firmware params --test 2 --out params.txt, then
+    firmware_ref/build/hilfw-controller --params params.txt -i can0 --arm
+    """
+    from bench_sim.params import load_bench_params
+    from hil.control_process import ControlOptions
+    from hil.firmware import params_text
+    from hil.launcher import build_controller, load_run_settings
+    from hil.rt.states import WatchdogConfig
+
+    bench = load_bench_params(bench_config)
+    controller, _scenario, _ = build_controller(test, diff, controller_config, bench)
+    settings = load_run_settings(run_config)
+    wd = dict(settings["watchdog"])
+    if recovery:
+        wd["recovery"] = recovery
+    ctl = settings["control"]
+    options = ControlOptions(arm_after=ctl["arm_after"], ramp_in_s=ctl["ramp_in_s"],
+                             soft_limit_m=ctl["soft_limit_m"],
+                             bench_heartbeat_timeout_s=ctl["bench_heartbeat_timeout_s"] or None)
+    text = params_text(controller, WatchdogConfig(**wd), options)
+    if out == "-":
+        sys.stdout.write(text)
+    else:
+        with open(out, "w", encoding="ascii") as fh:
+            fh.write(text)
+        click.echo(f"wrote {out}", err=True)
