@@ -512,8 +512,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                     p.kill()
                     p.wait()
         time.sleep(0.2)
-        notifier.stop()
-        logger.stop()
+        notifier.stop()  # also stops (flushes and closes) its listeners, the logger included
         log_bus.shutdown()
     summary = _summarize_run(run_dir, record, scenario, controller, baseline, log_path, csv,
                              procs)

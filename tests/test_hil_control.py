@@ -181,3 +181,18 @@ def test_latched_fault_is_rearmed_by_the_operator(tmp_path):
     assert np.all(faulted["u"] == 0.0) and np.all(faulted["state"] == State.FAULT)
     rearmed = control[control["cycle"] == events[2]["cycle"]]
     assert rearmed["t_ref"][0] == 0.0  # the reference restarts at the re-arm
+
+
+@pytest.mark.parametrize("fmt", ["asc", "blf"])
+def test_frame_log_formats(tmp_path, fmt):
+    """--log-format asc/blf: python-can's writers; every command is in the log, readable back."""
+    from hil import buses
+    from hil.launcher import run_hil
+
+    result = run_hil(test="1", duration=0.5, clock="lockstep", log_format=fmt,
+                     plan=buses.select_bus("virtual", f"fmt-{fmt}"), out_dir=tmp_path / "run",
+                     echo=lambda line: None)
+    n = sum(1 for m in can.LogReader(str(result.run_dir / f"frames.{fmt}"))
+            if m.arbitration_id == CODECS.valve_command.frame_id)
+    assert n == result.summary["control"]["commands_sent"] > 500
+    assert result.summary["failures"] == []
