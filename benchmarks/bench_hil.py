@@ -127,15 +127,11 @@ def _ensure_cyclictest() -> str | None:
 
 
 def _cyclictest(exe: str, n: int) -> np.ndarray:
+    from hil.launcher import cyclictest_histogram
+
     out = subprocess.run([exe, "-m", "-p", "80", "-i", "1000", "-l", str(n), "-q", "-h", "100000"],
                          capture_output=True, text=True, timeout=n / 1000 * 3 + 60).stdout
-    counts = []
-    for line in out.splitlines():
-        parts = line.split()
-        if len(parts) == 2 and parts[0].isdigit() and parts[1].isdigit():
-            counts.append((int(parts[0]), int(parts[1])))
-    values = np.repeat([c[0] for c in counts], [c[1] for c in counts]).astype(float)
-    return values
+    return cyclictest_histogram(out)
 
 
 def _pct(x: np.ndarray) -> dict:

@@ -316,16 +316,32 @@ def _heartbeat_listener(codecs):
 
 
 def _baseline(duration_s: float) -> subprocess.Popen | None:
-    """Start ``cyclictest`` for the run's length if it is installed (the machine's baseline)."""
+    """Start ``cyclictest`` for the run's length if it is installed (the machine's baseline).
+
+    It runs beside the nodes, so it measures the machine as the run saw it (and costs a little
+    CPU: one SCHED_FIFO thread waking every 1 ms).
+    """
     exe = shutil.which("cyclictest")
     if exe is None:
         return None
     loops = max(100, int(duration_s * 1000))
     try:
-        return subprocess.Popen([exe, "-m", "-p", "80", "-i", "1000", "-l", str(loops), "-q"],
+        return subprocess.Popen([exe, "-m", "-p", "80", "-i", "1000", "-l", str(loops), "-q",
+                                 "-h", "100000"],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     except OSError:
         return None
+
+
+def cyclictest_histogram(text: str) -> np.ndarray:
+    """Latencies (us) from ``cyclictest -h`` output: one value per counted wake-up."""
+    values, counts = [], []
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[0].isdigit() and parts[1].isdigit() and int(parts[1]):
+            values.append(int(parts[0]))
+            counts.append(int(parts[1]))
+    return np.repeat(np.array(values, dtype=float), counts)
 
 
 def _baseline_result(proc: subprocess.Popen | None) -> dict | None:
@@ -339,12 +355,13 @@ def _baseline_result(proc: subprocess.Popen | None) -> dict | None:
         proc.kill()
         proc.communicate()
         return None
-    import re
-    m = re.search(r"Min:\s*(\d+)\s+Act:\s*\d+\s+Avg:\s*(\d+)\s+Max:\s*(\d+)", out)
-    if not m:
+    lat = cyclictest_histogram(out)
+    if not len(lat):
         return {"tool": "cyclictest", "error": out.strip()[-200:]}
-    return {"tool": "cyclictest -m -p 80 -i 1000", "min_us": int(m.group(1)),
-            "avg_us": int(m.group(2)), "max_us": int(m.group(3))}
+    p = np.percentile(lat, [50.0, 99.0, 99.9])
+    return {"tool": "cyclictest -m -p 80 -i 1000", "n": int(len(lat)), "min_us": float(lat.min()),
+            "p50_us": float(p[0]), "p99_us": float(p[1]), "p99.9_us": float(p[2]),
+            "max_us": float(lat.max())}
 
 
 def _node_argv(kind: str, args: dict) -> list[str]:

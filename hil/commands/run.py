@@ -113,8 +113,12 @@ def _print(result, as_json: bool) -> None:
                    f" of {t['cycles']} cycles ({t['clock']})")
     base = s.get("baseline")
     if base and "max_us" in base:
-        click.echo(f"machine baseline ({base['tool']}, same time): min {base['min_us']} us, "
-                   f"avg {base['avg_us']} us, max {base['max_us']} us")
+        click.echo(f"machine baseline ({base['tool']}, same time) [us]: p50 "
+                   f"{_fmt(base['p50_us'], 1, 1)}  p99 {_fmt(base['p99_us'], 1, 1)}  p99.9 "
+                   f"{_fmt(base['p99.9_us'], 1, 1)}  max {_fmt(base['max_us'], 1, 1)}")
+        if t:
+            ratio = t["wake_latency_us"]["p99"] / max(base["p99_us"], 1.0)
+            click.echo(f"loop wake latency p99 / cyclictest p99 = {ratio:.2f}")
     else:
         click.echo("machine baseline: cyclictest not installed (apt-get install rt-tests)"
                    if s["run"]["clock"] == "realtime" else "machine baseline: n/a (lockstep)")
