@@ -196,3 +196,13 @@ def test_frame_log_formats(tmp_path, fmt):
             if m.arbitration_id == CODECS.valve_command.frame_id)
     assert n == result.summary["control"]["commands_sent"] > 500
     assert result.summary["failures"] == []
+
+
+def test_cyclictest_histogram_parsing():
+    from hil.launcher import cyclictest_histogram
+
+    text = ("# /dev/cpu_dma_latency set to 0us\n000000 000000\n000012 000003\n000013 000001\n"
+            "005466 000001\n# Total: 000000005\n# Min Latencies: 00012\n# Max Latencies: 05466\n"
+            "T: 0 ( 4242) P:80 I:1000 C:      5 Min:     12 Act:   13 Avg: 1103 Max:    5466\n")
+    lat = cyclictest_histogram(text)
+    assert lat.tolist() == [12.0, 12.0, 12.0, 13.0, 5466.0]
