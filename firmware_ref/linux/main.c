@@ -264,6 +264,7 @@ typedef struct {
     int last_prs_raw;        /* lockstep: raw counter of the last trigger, -1 none */
     uint32_t stalls, consecutive_stalls; /* lockstep: 2 s waits without a trigger */
     int64_t start_timeout_ns; /* lockstep: wall time to wait for the bench's first frame */
+    uint32_t skipped_ticks;   /* realtime: ticks skipped after overruns */
     uint8_t flags;            /* heartbeat flags */
 } ctl_t;
 
@@ -312,7 +313,7 @@ static void heartbeat(ctl_t *c, int64_t now_ns, int force, uint8_t flags)
     hb.state = (uint8_t)state;
     hb.fault_code = state == HILFW_STATE_FAULT ? (uint8_t)s->fault : 0u;
     hb.flags = (uint8_t)(flags | (s->active ? HILFW_CTRL_FLAG_ARMED : 0u));
-    hb.late_cycles = (uint16_t)(c->late_cycles > 0xFFFFu ? 0xFFFFu : c->late_cycles);
+    hb.late_cycles = (uint16_t)(c->skipped_ticks > 0xFFFFu ? 0xFFFFu : c->skipped_ticks);
     hilfw_pack_heartbeat(HILFW_ID_CONTROLLER_HEARTBEAT, &hb, c->hb_counter++, d);
     send_frame(c, HILFW_ID_CONTROLLER_HEARTBEAT, d);
 }
@@ -565,9 +566,7 @@ static int run_can(const options_t *o, hilfw_params *p)
     if (!o->lockstep && o->phase_us >= 0.0) {
         const int64_t grid = phase_lock(&c, period_ns, (int64_t)(o->phase_us * 1e3),
                                         arm_timeout_ns);
-        if (grid >= 0) {
-            t0 = grid;
-        }
+        t0 = grid >= 0 ? grid : mono_ns(); /* the phase lock may have waited */
     }
     heartbeat(&c, t0, 1, flags);
     next = ns_ts(t0);
@@ -597,11 +596,16 @@ static int run_can(const options_t *o, hilfw_params *p)
             tick += advance;
             wake = tick * period_ns;
         } else {
-            next.tv_nsec += (long)period_ns;
-            while (next.tv_nsec >= 1000000000L) {
-                next.tv_nsec -= 1000000000L;
-                next.tv_sec += 1;
+            /* next tick; after an overrun of a whole period or more, skip to the latest tick
+             * already due (RealtimeClock.wait): no burst of catch-up cycles */
+            int64_t due = ts_ns(&next) + period_ns;
+            const int64_t now = mono_ns();
+            if (now >= due + period_ns) {
+                const int64_t skipped = (now - due) / period_ns;
+                due += skipped * period_ns;
+                c.skipped_ticks += (uint32_t)skipped;
             }
+            next = ns_ts(due);
             while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR &&
                    !stop_requested) {
             }
@@ -650,12 +654,12 @@ static int run_can(const options_t *o, hilfw_params *p)
     if (!o->quiet) {
         fprintf(stderr,
                 "cycles %lld, state %d, last fault %d (detail %u), faults %u, late cycles %u, "
-                "send errors %u, lockstep stalls %u\n"
+                "send errors %u, lockstep stalls %u, skipped ticks %u\n"
                 "encoder frames accepted %u rejected %u lost %u; pressure accepted %u "
                 "rejected %u; bench heartbeats %u; unknown %u\n",
                 (long long)cycle, (int)c.node.sup.state, (int)c.node.sup.fault,
                 (unsigned)c.node.sup.detail, c.node.ctl.fault_count, c.late_cycles,
-                c.send_errors, c.stalls, c.enc.counts[0], hilfw_guard_rejected(&c.enc),
+                c.send_errors, c.stalls, c.skipped_ticks, c.enc.counts[0], hilfw_guard_rejected(&c.enc),
                 c.enc.lost, c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.hb.counts[0],
                 c.unknown);
     }
