@@ -393,6 +393,12 @@ def validate_inputs(*, test=None, diff=None, scenarios=(), faults=(), run_config
     settings = load_run_settings(run_config)
     bench_params = load_bench_params(bench_config)
     controller, scenario, _ = build_controller(test, diff, controller_config, bench_params)
+    if abs(controller.period - bench_params.period) > 1e-12:
+        raise UserInputError(
+            f"the control period ({controller_config or CONFIGS / 'controller.toml'}: "
+            f"law.period = {controller.period} s) differs from the bench's "
+            f"({bench_params.source}: integration.period = {bench_params.period} s); "
+            "`hil run` needs them equal")
     for s in scenarios:
         load_scenario(s)
     for i, f in enumerate(faults, start=1):

@@ -81,7 +81,7 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     bus = buses.open_bus(plan, can_filters=filters, receive_buffer_bytes=1 << 20)
     granted = apply_realtime(cpus={cpu} if cpu is not None else None) if rt else None
     node = control_node_from_settings(
-        bus, codecs, controller, settings, clock, params.period,
+        bus, codecs, controller, settings, clock, controller.period,
         duration if duration is not None else scenario.duration, jitter, signals, summary,
         recovery or (settings["watchdog"]["recovery"] if physical
                      else settings["run"]["simulator_recovery"]),
