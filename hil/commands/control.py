@@ -23,13 +23,17 @@ import click
               "disarmed at 0 V otherwise). Simulator buses arm by themselves.")
 @click.option("--firmware", is_flag=True, help="Use the C firmware's control step (hil.firmware).")
 @click.option("--recovery", type=click.Choice(["latched", "auto"]), default=None,
-              help="How FAULT is left (default from run.toml [watchdog]).")
+              help="How FAULT is left (default: run.toml [watchdog] recovery on a physical "
+              "interface, [run] simulator_recovery otherwise).")
 @click.option("--controller-config", type=click.Path(dir_okay=False, path_type=Path),
               help="Gains, differentiator, scenarios (default configs/controller.toml).")
 @click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path),
               help="Nominal model of the law (default configs/bench.toml).")
 @click.option("--run-config", type=click.Path(dir_okay=False, path_type=Path),
               help="HIL settings: watchdog, arming, soft limit (default configs/run.toml).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder for jitter.npy, control.npy and control.json (default "
+              "runs/<timestamp>-control/ unless --jitter/--signals/--summary name files).")
 @click.option("--jitter", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Per-cycle timing log (.npy).")
 @click.option("--signals", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -44,7 +48,7 @@ import click
               "(socketcan filters in the kernel; other IDs are then not even counted).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmware, recovery,
-            controller_config, bench_config, run_config, jitter, signals, summary, rt, cpu,
+            controller_config, bench_config, run_config, out, jitter, signals, summary, rt, cpu,
             kernel_filters, as_json):
     """Run the controller: N2OD differentiator + backstepping at 1 kHz over CAN.
 
@@ -65,6 +69,16 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     settings = load_run_settings(run_config)
     controller, scenario, params = build_controller(test, diff, controller_config, None,
                                                     firmware)
+    if out is not None or (jitter is None and signals is None and summary is None):
+        import datetime as _dt
+
+        from hil.paths import ROOT
+
+        out = out or ROOT / "runs" / (_dt.datetime.now().strftime("%Y%m%d-%H%M%S") + "-control")
+        out.mkdir(parents=True, exist_ok=True)
+        jitter = jitter or out / "jitter.npy"
+        signals = signals or out / "control.npy"
+        summary = summary or out / "control.json"
     extra = {"bitrate": bitrate} if bitrate else {}
     plan = buses.select_bus(interface, channel, fallback=False, **extra)
     if plan.single_process:
@@ -112,6 +126,7 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
         click.echo(f"controller: {result['cycles']} cycles, final state {result['state']}, "
                    f"last command {result['last_command_v']:.3f} V; wake latency p99 "
                    f"{wl.get('p99', float('nan')):.1f} us; rejects {result['rejects_by_reason']}")
+        click.echo(f"logs: {jitter}, {signals}, {summary}")
         if granted:
             click.echo("realtime: " + ", ".join(f"{k}={'yes' if v['granted'] else 'no'} "
                                                  f"({v['detail']})" for k, v in granted.items()))
