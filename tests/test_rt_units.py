@@ -186,3 +186,28 @@ def test_stop_is_final():
     s.stop(MS)
     assert not s.trip(FaultCode.ENCODER_TIMEOUT, 2 * MS)
     assert not s.rearm(3 * MS) and s.state == State.STOPPED and not s.active
+
+
+def test_realtime_helper_reports_what_was_granted():
+    """In a child process (the scheduler change must not leak into the test run)."""
+    code = textwrap.dedent("""
+        import gc, json, os
+        from hil.rt.sched import apply_realtime
+        r = apply_realtime(priority=10, cpus={0}, lock_memory=True, freeze_gc=True)
+        r["_policy"] = os.sched_getscheduler(0) == os.SCHED_FIFO
+        r["_affinity"] = sorted(os.sched_getaffinity(0))
+        r["_gc_enabled"] = gc.isenabled()
+        print(json.dumps(r))
+    """)
+    import json
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    r = json.loads(out.stdout)
+    assert set(r) >= {"sched_fifo", "affinity", "mlockall", "gc_frozen", "timer_slack"}
+    assert r["sched_fifo"]["granted"] == r["_policy"]  # the report tells the truth
+    assert r["affinity"]["granted"] == (r["_affinity"] == [0])
+    assert r["gc_frozen"]["granted"] and r["_gc_enabled"] is False
+    if os.geteuid() == 0:
+        assert r["sched_fifo"]["granted"] and r["mlockall"]["granted"]
+    else:
+        assert not r["sched_fifo"]["granted"] and r["sched_fifo"]["detail"]
