@@ -207,7 +207,5 @@ def test_realtime_helper_reports_what_was_granted():
     assert r["sched_fifo"]["granted"] == r["_policy"]  # the report tells the truth
     assert r["affinity"]["granted"] == (r["_affinity"] == [0])
     assert r["gc_frozen"]["granted"] and r["_gc_enabled"] is False
-    if os.geteuid() == 0:
+    if os.geteuid() == 0:  # root may do all of it (unprivileged: depends on rlimits)
         assert r["sched_fifo"]["granted"] and r["mlockall"]["granted"]
-    else:
-        assert not r["sched_fifo"]["granted"] and r["sched_fifo"]["detail"]
