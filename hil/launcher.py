@@ -247,6 +247,14 @@ def plot_run(run_dir: str | Path, title: str = "") -> Path:
     err = np.where(run, (c["y_meas"] - c["y_ref"]) * 1e3, np.nan)
     ax[1].plot(t, err)
     ax[1].set_ylabel("tracking error [mm]")
+    fault = c["state"] == 2
+    if fault.any():  # shade FAULT intervals (0 V sent) on the error and command panels
+        edges = np.flatnonzero(np.diff(np.r_[0, fault.astype(np.int8), 0]))
+        for k, (a, b) in enumerate(zip(edges[::2], edges[1::2])):
+            for axis in (ax[1], ax[2]):
+                axis.axvspan(t[a], t[min(b, len(t) - 1)], color="red", alpha=0.15,
+                             label="FAULT (0 V)" if k == 0 and axis is ax[1] else None)
+        ax[1].legend(loc="upper right")
     ax[2].plot(t, c["u"])
     ax[2].set_ylabel("valve command [V]")
     ax[3].plot(t, c["v_ref"], label="v reference")
