@@ -181,7 +181,8 @@ class BenchNode:
         self._hb_counter = 0
         self._em_counter = 0
         self._last_hb_step = -10 ** 9
-        self._last_hb_key = None
+        self._last_hb_key = -1
+        self._hb_steps = max(1, int(round(self.options.heartbeat_period_s / self.period)))
         self.sent = {"EncoderPosition": 0, "ChamberPressures": 0, "Accelerometer": 0,
                      "BenchHeartbeat": 0, "BenchEmergency": 0}
         self.records: MappedRecords | None = None
@@ -369,9 +370,10 @@ class BenchNode:
         self.u_applied = u
 
     def _heartbeat(self, flags: int, force: bool = False) -> None:
-        key = (self.state, self.fault_code, flags)
-        hb_steps = max(1, int(round(self.options.heartbeat_period_s / self.period)))
-        if not force and key == self._last_hb_key and self.step - self._last_hb_step < hb_steps:
+        """Every heartbeat period and on any change of state, fault code or flags."""
+        key = (int(self.state) << 16) | (self.fault_code << 8) | flags  # an int: no allocation
+        if not force and key == self._last_hb_key and \
+                self.step - self._last_hb_step < self._hb_steps:
             return
         plan = self.injector.tx_plan("BenchHeartbeat")
         self._last_hb_key = key
