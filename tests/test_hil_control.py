@@ -206,3 +206,17 @@ def test_cyclictest_histogram_parsing():
             "T: 0 ( 4242) P:80 I:1000 C:      5 Min:     12 Act:   13 Avg: 1103 Max:    5466\n")
     lat = cyclictest_histogram(text)
     assert lat.tolist() == [12.0, 12.0, 12.0, 13.0, 5466.0]
+
+
+def test_firmware_controller_ramps_in_too(tmp_path):
+    try:
+        from hil.firmware import FirmwareController
+        fw = FirmwareController.from_config(CFG, PARAMS)
+    except UserInputError as exc:
+        pytest.skip(f"C firmware library not available: {exc}")
+    summary, control, _ = run(tmp_path, fw, x0=rest_state(PARAMS, 0.02), duration=1.5,
+                              ramp_in_s=1.0, firmware=True)
+    run_ = control[control["state"] == State.RUN]
+    assert "ramping in from 20.00 mm" in summary["arming"][0]["note"]
+    assert run_["y_ref"][0] == pytest.approx(0.02, abs=1e-6)
+    assert np.max(np.abs(run_["y_meas"] - run_["y_ref"])) < 0.5e-3
