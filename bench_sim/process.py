@@ -527,6 +527,9 @@ class BenchNode:
                     if skipped > 0:  # the loop overran: keep bench time = wall time
                         self.late_ticks += skipped
                         for _ in range(skipped):
+                            # The valve watchdog runs on bench steps here too: a stall of the
+                            # bench must not hold a stale command longer than its timeout.
+                            u = self._valve_voltage()
                             plant.step(u)
                             self.step += 1
         finally:
