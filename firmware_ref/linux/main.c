@@ -58,6 +58,7 @@ typedef struct {
     int quiet;
     double phase_us;      /* realtime: ticks this long after the bench's early encoder frames; <0 off */
     double fresh_wait_us; /* realtime: wait this long after the tick for this period's frames */
+    int verbose;          /* a status line per second of wall time, and every state change */
 } options_t;
 
 static void usage(FILE *out)
@@ -79,6 +80,7 @@ static void usage(FILE *out)
             "                        frames before computing on older ones (default 400; 0: off)\n"
             "      --replay CSV      offline: rows t,y,p1,p2 -> u per row on stdout; no CAN\n"
             "  -q, --quiet           no summary on stderr\n"
+            "  -v, --verbose         state changes and a status line every second on stderr\n"
             "  -h, --help            this help\n");
 }
 
@@ -91,6 +93,7 @@ static int parse_args(int argc, char **argv, options_t *o)
         {"arm", no_argument, NULL, 'A'},           {"no-arm", no_argument, NULL, 'N'},
         {"replay", required_argument, NULL, 'R'},  {"quiet", no_argument, NULL, 'q'},
         {"phase-us", required_argument, NULL, 'P'}, {"fresh-wait-us", required_argument, NULL, 'W'},
+        {"verbose", no_argument, NULL, 'v'},
         {"help", no_argument, NULL, 'h'},          {NULL, 0, NULL, 0}};
     int ch;
     char *end;
@@ -100,7 +103,7 @@ static int parse_args(int argc, char **argv, options_t *o)
     o->arm_timeout_s = 10.0;
     o->phase_us = 50.0;
     o->fresh_wait_us = 400.0;
-    while ((ch = getopt_long(argc, argv, "p:i:d:qh", longs, NULL)) != -1) {
+    while ((ch = getopt_long(argc, argv, "p:i:d:qvh", longs, NULL)) != -1) {
         switch (ch) {
         case 'p': o->params = optarg; break;
         case 'i': o->interface = optarg; break;
@@ -146,6 +149,7 @@ static int parse_args(int argc, char **argv, options_t *o)
             }
             break;
         case 'q': o->quiet = 1; break;
+        case 'v': o->verbose = 1; break;
         case 'h': usage(stdout); exit(0);
         default: usage(stderr); return -1;
         }
@@ -531,6 +535,9 @@ static int run_can(const options_t *o, hilfw_params *p)
     const uint8_t flags = (uint8_t)(HILFW_CTRL_FLAG_FIRMWARE | (o->lockstep ? HILFW_CTRL_FLAG_LOCKSTEP : 0));
     struct timespec next;
     int64_t t0, wake = 0, cycle = 0, tick = 0, first_arm_ns = -1;
+    const int64_t start_wall_ns = mono_ns();
+    int64_t last_status_ns = 0;
+    int last_state = -1;
     const int64_t fresh_wait_ns = (int64_t)(o->fresh_wait_us * 1e3);
     int status = 0;
     uint8_t enc_echo = 0;
@@ -563,10 +570,18 @@ static int run_can(const options_t *o, hilfw_params *p)
         }
     }
     t0 = o->lockstep ? 0 : mono_ns();
+    if (o->verbose) {
+        fprintf(stderr, "[0.000 s] %s on %s, period %.6g s\n",
+                o->lockstep ? "lockstep" : "realtime", o->interface, p->period);
+    }
     if (!o->lockstep && o->phase_us >= 0.0) {
         const int64_t grid = phase_lock(&c, period_ns, (int64_t)(o->phase_us * 1e3),
                                         arm_timeout_ns);
         t0 = grid >= 0 ? grid : mono_ns(); /* the phase lock may have waited */
+        if (o->verbose) {
+            fprintf(stderr, "[%.3f s] phase lock: %s\n", (double)(mono_ns() - start_wall_ns) * 1e-9,
+                    grid >= 0 ? "on the bench's encoder frames" : "no encoder frames (free running)");
+        }
     }
     heartbeat(&c, t0, 1, flags);
     next = ns_ts(t0);
@@ -636,6 +651,18 @@ static int run_can(const options_t *o, hilfw_params *p)
             }
         }
         heartbeat(&c, wake, 0, flags);
+        if (o->verbose) {
+            const int64_t wall = mono_ns();
+            if ((int)c.node.sup.state != last_state || wall - last_status_ns >= 1000000000) {
+                fprintf(stderr, "[%.3f s] cycle %lld state %d fault %d u %.4f V, encoder %u "
+                                "pressure %u accepted, skipped ticks %u\n",
+                        (double)(wall - start_wall_ns) * 1e-9, (long long)cycle,
+                        (int)c.node.sup.state, (int)c.node.sup.fault, (double)c.node.u,
+                        c.enc.counts[0], c.prs.counts[0], c.skipped_ticks);
+                last_state = (int)c.node.sup.state;
+                last_status_ns = wall;
+            }
+        }
         cycle++;
         if (c.node.sup.state == HILFW_STATE_INIT && wake - t0 > arm_timeout_ns) {
             fprintf(stderr, "not armed within %.3g s: %s\n", o->arm_timeout_s,
