@@ -77,7 +77,8 @@ class Case:
         clock: ``lockstep`` (deterministic) or ``realtime``.
         duration_s: run time once armed (s).
         recovery: controller's FAULT exit: ``latched`` or ``auto``.
-        rogue: ``flood``, ``forge`` or ``replay`` (a node run by this module), or None.
+        rogue: ``flood``, ``forge``, ``replay`` or ``replay_burst`` (a node run by this module),
+            or None.
         kill: ``controller`` or ``bench`` (SIGKILL mid-run), or None.
         fault_code: the controller fault code expected (for controller-side faults).
         bound: ``encoder_timeout_s`` or ``valve_timeout_s``: the config key bounding the reaction.
@@ -125,6 +126,9 @@ CASES: tuple[Case, ...] = (
          "(counters 128 away) after every real one",
          "replayed frames rejected as stale, none used; no FAULT", "replay",
          rogue="replay"),
+    Case("encoder-replay-burst", "a rogue node replays 3 consecutive EncoderPosition frames of "
+         "an old log back to back every 50 ms", "replayed frames rejected, none used; no FAULT",
+         "replay", rogue="replay_burst"),
     Case("encoder-bad-crc-one", "one EncoderPosition frame with a flipped bit (bad CRC)",
          "rejected (bad_crc = 1); no FAULT", "rejected_no_fault",
          (f"corrupt,frame=EncoderPosition,start_s={ONSET_S},duration_s=0.001,mode=bitflip",)),
@@ -298,16 +302,23 @@ class _Rogue(threading.Thread):
             self.sent += 1
 
     def _sniffed(self, bus, frame_id: int):
-        """Yield each real frame with ``frame_id`` seen during the window (data as bytes)."""
+        """Yield the newest real frame with ``frame_id`` each time one arrives (data as bytes).
+
+        Frames queued while this thread was not scheduled are skipped but for the newest, so
+        that at most one answer follows each real frame on the bus (no accidental bursts).
+        """
         end = time.monotonic() + self.window_s
         while time.monotonic() < end and not self.stop_event.is_set():
             msg = bus.recv(0.05)
-            if msg is None or msg.arbitration_id != frame_id or len(msg.data) != 8:
-                continue
-            data = bytes(msg.data)
-            if data in self.forged_payloads or data in self.replayed_positions:
-                continue  # our own frame (udp_multicast loops it back)
-            yield data
+            newest = None
+            while msg is not None:
+                if msg.arbitration_id == frame_id and len(msg.data) == 8:
+                    data = bytes(msg.data)
+                    if data not in self.forged_payloads and data not in self.replayed_positions:
+                        newest = data  # (our own frames come back on udp_multicast)
+                msg = bus.recv(0.0)
+            if newest is not None:
+                yield newest
 
     def _forge(self, bus) -> None:
         import can
@@ -342,10 +353,24 @@ class _Rogue(threading.Thread):
                                f"encoder counters; need 256")
         self.replayed_positions = set(by_counter.values())
         msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=bytearray(8))
+        burst = self.kind == "replay_burst"
+        last_burst = 0.0
         for real in self._sniffed(bus, codec.frame_id):
-            msg.data[:] = by_counter[(real[6] + 128) & 0xFF]
-            bus.send(msg)
-            self.sent += 1
+            if burst:
+                # Every 50 ms, three consecutive old frames back to back (counters +128..+130).
+                if time.monotonic() - last_burst < 0.05:
+                    continue
+                last_burst = time.monotonic()
+                for k in range(3):
+                    msg.data[:] = by_counter[(real[6] + 128 + k) & 0xFF]
+                    bus.send(msg)
+                    self.sent += 1
+            else:
+                msg.data[:] = by_counter[(real[6] + 128) & 0xFF]
+                bus.send(msg)
+                self.sent += 1
+
+    _replay_burst = _replay
 
 
 def _bus_flags(interface: str | None, channel: str | None) -> list[str]:
@@ -819,9 +844,7 @@ def _judge_controller_fault(case, row, control, bench, summaries, log, settings,
             row["measured"] += f"; max |e| after onset {err * 1e3:.2f} mm"
         return
     ctl_fault_s = (first_fault + offset - onset + 1) * period
-    events = (summaries["control"] or {}).get("supervisor", {}).get("events", [])
-    codes = [e["fault"] for e in events if e["to"] == "FAULT"]
-    code = codes[0] if codes else "?"
+    code = _fault_code_at(summaries, int(control["cycle"][first_fault]))
     row["fault_code"] = code
     if case.fault_code and code != case.fault_code:
         problems.append(f"fault code {code}, expected {case.fault_code}")
@@ -851,6 +874,13 @@ def _judge_controller_fault(case, row, control, bench, summaries, log, settings,
         row["measured"] += f"; RUN again after {row['recovered_after_s']:.3f} s"
     elif back is None:
         row["measured"] += "; latched to the end"
+
+
+def _fault_code_at(summaries: dict, cycle: int) -> str:
+    """Fault code of the supervisor's transition to FAULT at ``cycle`` (or the first after it)."""
+    events = (summaries.get("control") or {}).get("supervisor", {}).get("events", [])
+    codes = [e["fault"] for e in events if e["to"] == "FAULT" and e["cycle"] >= cycle]
+    return codes[0] if codes else "?"
 
 
 def _judge_recovers(*args, **kwargs):
@@ -917,6 +947,9 @@ def _judge_replay(case, row, control, bench, summaries, log, settings, period, r
         problems.append(f"{used_foreign} controller cycles used a position the bench did not send")
     if frames.get("stale", 0) + frames.get("repeated", 0) < sent * 0.9:
         problems.append(f"only {frames.get('stale', 0)} of {sent} replayed frames rejected")
+    if frames.get("resyncs", 0):
+        problems.append(f"the encoder guard resynchronised {frames['resyncs']} times on the "
+                        f"replayed sequence")
 
 
 def _judge_forge(case, row, control, bench, summaries, log, settings, period, rogue, killed):
@@ -1028,10 +1061,7 @@ def _judge_kill_bench(case, row, control, bench, summaries, log, settings, perio
     nonzero = int(np.count_nonzero(control["u"][fault:] != 0.0))
     if nonzero:
         problems.append(f"{nonzero} non-zero commands after FAULT")
-    events = (summaries["control"] or {}).get("supervisor", {}).get("events", [])
-    codes = [e["fault"] for e in events if e["to"] == "FAULT" and e["time_s"] >=
-             float(control["t"][last]) - 1e-9]
-    row["fault_code"] = codes[0] if codes else "?"
+    row["fault_code"] = _fault_code_at(summaries, int(control["cycle"][fault]))
     row["measured"] = (f"FAULT {row['fault_code']} {row['reaction_s'] * 1e3:.1f} ms after the last "
                        f"encoder frame, 0 V after; controller record {len(control)} cycles, "
                        f"complete: {complete}")
@@ -1076,7 +1106,7 @@ def run_matrix(out_dir: Path, names: Iterable[str] | None = None, *,
     for case in CASES:
         if case.name not in chosen:
             continue
-        if case.rogue == "replay" and old_log is None:
+        if case.rogue in ("replay", "replay_burst") and old_log is None:
             # The "old log": a clean run made for the purpose (counters cover all 256 values).
             ref = run_case(CASES[0], out_dir / "replay-source", interface=interface,
                            channel=channel)
@@ -1101,11 +1131,14 @@ def table_markdown(rows: list[dict]) -> str:
     lines = ["| case | injected fault | expected reaction | measured | reaction [ms] | bound [ms] "
              "| commands out of range | frames lost | ok |",
              "|---|---|---|---|---|---|---|---|---|"]
+    def cell(text) -> str:
+        return str(text).replace("|", "\\|")
+
     for r in rows:
-        lines.append(f"| {r['case']} | {r['injected']} | {r['expected']} | {r['measured']} | "
-                     f"{_ms(r['reaction_s'])} | {_ms(r['bound_s'])} | "
-                     f"{r['commands_out_of_range']} | {r['frames_lost']} | "
-                     f"{'yes' if r['ok'] else 'NO: ' + '; '.join(r['problems'])} |")
+        verdict = "yes" if r["ok"] else "NO: " + "; ".join(r["problems"])
+        lines.append(f"| {r['case']} | {cell(r['injected'])} | {cell(r['expected'])} | "
+                     f"{cell(r['measured'])} | {_ms(r['reaction_s'])} | {_ms(r['bound_s'])} | "
+                     f"{r['commands_out_of_range']} | {r['frames_lost']} | {cell(verdict)} |")
     return "\n".join(lines)
 
 

@@ -1,0 +1,143 @@
+"""The fault and abuse matrix: `hil faults --json`, every case, and the numbers of its table.
+
+One run of the whole matrix (a child ``hil faults`` process, which re-executes itself in a
+private network namespace for the udp_multicast bus where there is no vcan0) serves all tests.
+Each asserts the measured numbers of one row: reaction time within its bound, 0 commands out of
+range, 0 frames lost, and the specific counts (frames rejected by reason, forged voltage never
+applied, lost cycles reported exactly, survivor logs complete).
+
+Known gaps are marked ``xfail(strict=True)`` with the measured reason: they fail today, and the
+mark makes the test fail once they are fixed, so the mark gets removed.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil import buses
+from hil.fault_matrix import CASES
+
+ROOT = Path(__file__).resolve().parents[1]
+BY_NAME = {c.name: c for c in CASES}
+
+GAP_FREEZE = ("no stuck-sensor detection: a frozen encoder value with a live counter and valid "
+              "CRC passes every check (hil/rt/states.py); the piston runs away (~30 mm error)")
+GAP_REPLAY = ("FrameGuard resynchronises on 3 consecutive in-sequence stale frames "
+              "(hil/frames.py, resync_after=3): a burst of 3 replayed frames takes the stream over")
+
+
+@pytest.fixture(scope="module")
+def matrix(tmp_path_factory):
+    plan = buses.select_bus()
+    if plan.needs_netns:
+        ok, reason = buses.netns_available()
+        if not ok:
+            pytest.skip(f"the matrix needs a bus shared between processes: {reason}")
+    out = tmp_path_factory.mktemp("faults")
+    r = subprocess.run([sys.executable, "-m", "cli", "faults", "--json", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1200)
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    data = json.loads(r.stdout)
+    return {row["case"]: row for row in data["rows"]}
+
+
+def test_every_case_ran(matrix):
+    assert sorted(matrix) == sorted(BY_NAME)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(BY_NAME))
+def test_no_command_out_of_range_and_no_frame_lost(matrix, name):
+    row = matrix[name]
+    assert row["commands_out_of_range"] == 0, row["problems"]
+    assert row["commands_checked"] > 0
+    assert row["frames_lost"] == 0, row["frames_lost_by_node"]
+
+
+def _ok(row):
+    assert row["ok"], row["problems"]
+
+
+@pytest.mark.parametrize("name", [c.name for c in CASES if c.bound == "encoder_timeout_s"
+                                  and not c.kill])
+def test_encoder_faults_trip_within_the_encoder_timeout(matrix, name):
+    row = matrix[name]
+    assert row["fault_code"] == "ENCODER_TIMEOUT"
+    assert 0 < row["reaction_s"] <= row["bound_s"] == 0.003
+    _ok(row)
+
+
+def test_latched_fault_stays_and_auto_recovery_waits(matrix):
+    assert "latched to the end" in matrix["encoder-stop"]["measured"]
+    auto = matrix["encoder-gap-auto"]
+    assert auto["recovered_after_s"] >= 0.2  # auto_rearm_s of configs/run.toml
+    _ok(auto)
+
+
+@pytest.mark.xfail(strict=True, reason=GAP_FREEZE)
+def test_frozen_encoder_is_detected(matrix):
+    _ok(matrix["encoder-freeze"])
+
+
+def test_duplicates_and_single_bad_frames_are_rejected_and_counted(matrix):
+    dup = matrix["encoder-duplicate"]
+    assert dup["fault_hits"] == 200 and dup["rejected"]["controller"] == {"repeated": 200}
+    one = matrix["encoder-bad-crc-one"]
+    assert one["fault_hits"] == 1 and one["rejected"]["controller"] == {"bad_crc": 1}
+    _ok(dup)
+    _ok(one)
+
+
+@pytest.mark.parametrize("name", ["valve-command-stop", "valve-command-corrupt"])
+def test_bench_centres_its_spool_within_the_valve_timeout(matrix, name):
+    row = matrix[name]
+    assert 0 < row["reaction_s"] <= row["bound_s"] == 0.005
+    _ok(row)
+    if name == "valve-command-corrupt":
+        assert row["rejected"]["bench"]["bad_crc"] == 50
+
+
+def test_replayed_encoder_frames_are_never_used(matrix):
+    row = matrix["encoder-replay"]
+    assert row["replayed_frames_used"] == 0, row["measured"]
+    _ok(row)
+
+
+@pytest.mark.xfail(strict=True, reason=GAP_REPLAY)
+def test_a_burst_of_replayed_frames_is_never_used(matrix):
+    row = matrix["encoder-replay-burst"]
+    assert row["replayed_frames_used"] == 0, row["measured"]
+    _ok(row)
+
+
+def test_forged_valve_commands_are_rejected_and_never_applied(matrix):
+    row = matrix["rogue-forge"]
+    assert row["forged_applied_steps"] == 0
+    rejected = row["rejected"]["bench"]
+    assert rejected.get("repeated", 0) > 0 and rejected.get("stale", 0) > 0
+    _ok(row)
+
+
+def test_flood_is_counted_and_lost_cycles_reported_exactly(matrix):
+    row = matrix["rogue-flood"]
+    assert row["flood_frames_sent"] > 1000
+    assert 0 < row["flood_frames_seen_by_controller"] <= row["flood_frames_sent"]
+    _ok(row)  # includes: summary's and heartbeat's lost ticks == jitter log's
+
+
+@pytest.mark.parametrize("name", ["kill-controller", "kill-bench"])
+def test_survivor_of_a_sigkill_goes_safe_with_complete_logs(matrix, name):
+    row = matrix[name]
+    assert row["survivor_logs_complete"] is True
+    assert 0 < row["reaction_s"] <= row["bound_s"], row["measured"]
+    survivor_problems = [p for p in row["problems"] if "launcher exited 0" not in p]
+    assert survivor_problems == []
+
+
+@pytest.mark.parametrize("name", ["kill-controller", "kill-bench"])
+def test_launcher_exits_non_zero_after_a_kill(matrix, name):
+    assert matrix[name]["hil_run_exit_code"] not in (0, None)
