@@ -664,9 +664,12 @@ static int run_can(const options_t *o, hilfw_params *p)
             }
         }
         cycle++;
-        if (c.node.sup.state == HILFW_STATE_INIT && wake - t0 > arm_timeout_ns) {
+        if (first_arm_ns < 0 && wake - t0 > arm_timeout_ns) {
+            /* never armed: still in INIT, or in FAULT from INIT (e.g. deadline misses) */
             fprintf(stderr, "not armed within %.3g s: %s\n", o->arm_timeout_s,
-                    o->arm == 0 ? "arming not requested" : "no plausible sensor frames");
+                    o->arm == 0 ? "arming not requested"
+                    : c.node.sup.state == HILFW_STATE_FAULT ? "FAULT before arming"
+                                                             : "no plausible sensor frames");
             status = o->arm == 0 ? 0 : 1;
             break;
         }
