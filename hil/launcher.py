@@ -522,6 +522,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         problem = _wait_controller(procs, threads, limit, duration, echo, stop_requested)
         if problem:
             record["problem"] = problem
+            # Let the survivor's own watchdog act (and be logged) before it is stopped.
+            time.sleep(0.3)
         if stop_requested.is_set():
             echo("stop requested (SIGINT/SIGTERM): stopping the controller, then the bench")
             record["stopped_by_signal"] = True
