@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 ## The main job on the embedded default: bench + controller over a virtual CAN bus, 10 s.
+## --rt asks for SCHED_FIFO, locked memory and a frozen GC, and reports what the OS granted
+## (without root it runs on, at normal priority, and says so).
 demo: $(STAMP)
-	$(VENV)/bin/hil run --duration 10
+	$(VENV)/bin/hil run --duration 10 --rt
 
 ## The whole test suite: the C firmware's unit tests (plain and sanitized), then pytest.
 test: $(STAMP) test-c test-python
