@@ -413,6 +413,12 @@ class ControlNode:
         now = time.monotonic_ns()
         return t0 + ((now - t0) // period) * period  # the latest grid point not in the future
 
+    def _never_armed_reason(self) -> str:
+        sup = self.supervisor
+        if sup.state == State.FAULT:
+            return f"FAULT before arming ({sup.fault.name})"
+        return "no plausible sensor frames" if self.options.arm else "arming not requested (--arm)"
+
     def _plausible(self, y: float, p1: float, p2: float) -> bool:
         c = self.supervisor.config
         soft = self.options.soft_limit_m
@@ -521,11 +527,6 @@ class ControlNode:
                                        and self._plausible(y, p1, p2) else 0)
                 if opts.arm and self._plausible_run >= opts.arm_after:
                     sup.arm(now, cycle, "armed after plausible sensor frames")
-                elif arm_timeout_ns is not None and now - t0 > arm_timeout_ns:
-                    self.error = ("not armed within the arming timeout: "
-                                  + ("no plausible sensor frames" if opts.arm else
-                                     "arming not requested (--arm)"))
-                    break
             elif prev == State.FAULT and self.rearm_event.is_set():
                 self.rearm_event.clear()
                 sup.rearm(now, cycle, "re-armed by the operator")
@@ -584,6 +585,14 @@ class ControlNode:
                 rec["valid"][i] = 1
             cycle += 1
             self.cycles = cycle
+            if arm_timeout_ns is not None and self.first_arm_ns < 0 and \
+                    now - t0 > arm_timeout_ns:
+                # Never armed: still in INIT, or in FAULT entered from INIT (deadline misses, a
+                # bench fault): a latched FAULT would otherwise run forever. Checked after the
+                # cycle, as firmware_ref/linux/main.c does.
+                self.error = ("not armed within the arming timeout "
+                              f"({opts.arm_timeout_s:g} s): " + self._never_armed_reason())
+                break
             if duration_ns is not None and self.first_arm_ns >= 0 and \
                     now - self.first_arm_ns >= duration_ns - period_ns // 2:
                 break

@@ -26,6 +26,7 @@ class PythonNodeReference:
         self.enc_seen_ns = self.prs_seen_ns = self.bench_hb_seen_ns = -1
         self.plausible_run = 0
         self.arm_ns = -1
+        self.first_arm_ns = -1
         self.hb_timeout_ns = (int(options.bench_heartbeat_timeout_s * 1e9)
                               if options.bench_heartbeat_timeout_s else None)
 
@@ -45,6 +46,13 @@ class PythonNodeReference:
         else:
             self.ctrl.trajectory = self.traj
         self.arm_ns = wake
+        if self.first_arm_ns < 0:
+            self.first_arm_ns = wake
+
+    def arm_timed_out(self, wake, t0, arm_timeout_ns):
+        """After a cycle: never armed within the arming timeout (still INIT, or FAULT from INIT);
+        ControlNode._loop and firmware_ref/linux/main.c then stop with an error."""
+        return self.first_arm_ns < 0 and wake - t0 > arm_timeout_ns
 
     def cycle(self, wake, cycle, enc_new, y, prs_new, p1, p2, late, hb_state, hb_fault, rearm):
         sup, opt, ctrl = self.sup, self.opt, self.ctrl
