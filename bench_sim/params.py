@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil.config import ConfigError, Field, line_of, load_toml, validate
+from hil.config import ConfigError, Field, line_of, read_toml, validate
 from hil.paths import CONFIGS
 
 __all__ = ["BenchParams", "SensorParams", "SCHEMA", "DEFAULT_PATH", "load_bench_params",
@@ -282,8 +282,8 @@ def load_bench_params(path: str | Path | None = None) -> BenchParams:
         ConfigError: the file is missing, invalid, or breaks a rule; the message names the key.
     """
     path = Path(path) if path is not None else DEFAULT_PATH
-    cfg = load_toml(path, SCHEMA)
-    return _from_validated(cfg, str(path), path.read_text(encoding="utf-8"))
+    data, text = read_toml(path)
+    return _from_validated(validate(data, SCHEMA, str(path), text), str(path), text)
 
 
 def with_changes(params: BenchParams, **changes: Any) -> BenchParams:

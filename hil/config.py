@@ -25,7 +25,8 @@ from typing import Any, Callable, Mapping
 
 from hil.errors import UserInputError
 
-__all__ = ["ConfigError", "Field", "REQUIRED", "line_of", "load_toml", "validate", "schema_defaults"]
+__all__ = ["ConfigError", "Field", "REQUIRED", "line_of", "read_toml", "load_toml", "validate",
+           "schema_defaults"]
 
 
 class _Required:
@@ -194,11 +195,11 @@ def schema_defaults(schema: Schema) -> dict[str, Any]:
     return validate({}, schema, "<defaults>")
 
 
-def load_toml(path: str | Path, schema: Schema) -> dict[str, Any]:
-    """Read a TOML file and validate it against ``schema``.
+def read_toml(path: str | Path) -> tuple[dict[str, Any], str]:
+    """Read and parse a TOML file, unvalidated: ``(data, text)`` (the text locates keys' lines).
 
     Raises:
-        ConfigError: the file is missing, unreadable, not valid TOML, or does not match the schema.
+        ConfigError: the file is missing, unreadable or not valid TOML (with the line if known).
     """
     path = Path(path)
     try:
@@ -213,4 +214,14 @@ def load_toml(path: str | Path, schema: Schema) -> dict[str, Any]:
         m = re.search(r"line (\d+)", str(exc))
         raise ConfigError(str(path), "", f"not valid TOML: {exc}",
                           int(m.group(1)) if m else None) from None
+    return data, text
+
+
+def load_toml(path: str | Path, schema: Schema) -> dict[str, Any]:
+    """Read a TOML file and validate it against ``schema``.
+
+    Raises:
+        ConfigError: the file is missing, unreadable, not valid TOML, or does not match the schema.
+    """
+    data, text = read_toml(path)
     return validate(data, schema, str(path), text)

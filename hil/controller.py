@@ -26,13 +26,12 @@ lets the caller (the watchdog) decide what to do with the flag.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 from hil import backstepping
-from hil.config import ConfigError, Field, line_of, validate
+from hil.config import ConfigError, Field, line_of, read_toml, validate
 from hil.paths import CONFIGS
 from hil.trajectory import Trajectory, trajectory_from_config
 
@@ -159,16 +158,7 @@ def load_controller_config(path: str | Path | None = None,
         ConfigError: naming the file, line and key.
     """
     path = Path(path) if path is not None else DEFAULT_PATH
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(str(path), "", "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), "", f"cannot be read: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "", f"not valid TOML: {exc}") from None
+    data, text = read_toml(path)
     return controller_config_from_mapping(data, str(path), text, half_stroke)
 
 
