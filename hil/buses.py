@@ -381,6 +381,24 @@ def _python_can_config(interface: str | None, channel: Any) -> dict:
                              f"cannot be read: {exc}") from None
 
 
+def _configured_plan(interface: str, cfg: dict, kwargs: dict, origin: str, how: str) -> BusPlan:
+    """The plan for an interface named by flags or python-can's configuration.
+
+    ``cfg`` is python-can's merged configuration without its ``interface`` key; a missing channel
+    becomes the interface's default, the interface's default arguments fill what ``cfg`` leaves
+    out, and ``kwargs`` (the caller's) override both.
+    """
+    channel = cfg.pop("channel", None)
+    if channel is None:
+        channel = _DEFAULT_CHANNELS.get(interface)
+    for key, value in _DEFAULT_KWARGS.get(interface, {}).items():
+        cfg.setdefault(key, value)
+    cfg.update(kwargs)
+    plan = BusPlan(interface, channel, cfg, origin)
+    plan.message = _plan_message(plan, how)
+    return _netns_flag(plan)
+
+
 def select_bus(interface: str | None = None, channel: Any = None, *, fallback: bool = True,
                allow_netns: bool = True, **kwargs: Any) -> BusPlan:
     """Decide which bus to open (see the module docstring for the order).
@@ -402,29 +420,14 @@ def select_bus(interface: str | None = None, channel: Any = None, *, fallback: b
     if interface is not None or channel is not None:
         cfg = _python_can_config(interface, channel)
         chosen_interface = cfg.pop("interface", None) or DEFAULT_INTERFACE
-        chosen_channel = cfg.pop("channel", None)
-        if chosen_channel is None:
-            chosen_channel = _DEFAULT_CHANNELS.get(chosen_interface)
-        for key, value in _DEFAULT_KWARGS.get(chosen_interface, {}).items():
-            cfg.setdefault(key, value)
-        cfg.update(kwargs)
-        plan = BusPlan(chosen_interface, chosen_channel, cfg, "flags")
-        plan.message = _plan_message(plan, "as given")
-        return _netns_flag(plan)
+        return _configured_plan(chosen_interface, cfg, kwargs, "flags", "as given")
     cfg = _python_can_config(None, None)
     if cfg.get("interface"):
         chosen_interface = cfg.pop("interface")
         _check_interface(chosen_interface, "python-can configuration (~/.canrc, CAN_INTERFACE)")
-        chosen_channel = cfg.pop("channel", None)
-        if chosen_channel is None:
-            chosen_channel = _DEFAULT_CHANNELS.get(chosen_interface)
-        for key, value in _DEFAULT_KWARGS.get(chosen_interface, {}).items():
-            cfg.setdefault(key, value)
-        cfg.update(kwargs)
-        plan = BusPlan(chosen_interface, chosen_channel, cfg, "python-can config")
-        plan.message = _plan_message(plan, "from python-can's configuration "
-                                           "(can.rc, CAN_INTERFACE/CAN_CHANNEL, ~/.canrc)")
-        return _netns_flag(plan)
+        return _configured_plan(chosen_interface, cfg, kwargs, "python-can config",
+                                "from python-can's configuration "
+                                "(can.rc, CAN_INTERFACE/CAN_CHANNEL, ~/.canrc)")
     cfg.pop("interface", None)
     cfg.pop("channel", None)
     cfg.update(kwargs)
