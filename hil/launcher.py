@@ -389,8 +389,11 @@ def _node_argv(kind: str, args: dict) -> list[str]:
 
 
 def validate_inputs(*, test=None, diff=None, scenarios=(), faults=(), run_config=None,
-                    controller_config=None, bench_config=None):
+                    controller_config=None, bench_config=None, firmware: bool = False):
     """Read and check every input of a run before anything starts (raises UserInputError).
+
+    With ``firmware`` the C library is loaded (built when missing or stale) here, so that a
+    missing compiler is reported before any process starts.
 
     Returns:
         (settings, bench_params, controller, scenario)
@@ -400,7 +403,8 @@ def validate_inputs(*, test=None, diff=None, scenarios=(), faults=(), run_config
 
     settings = load_run_settings(run_config)
     bench_params = load_bench_params(bench_config)
-    controller, scenario, _ = build_controller(test, diff, controller_config, bench_params)
+    controller, scenario, _ = build_controller(test, diff, controller_config, bench_params,
+                                               firmware=firmware)
     if abs(controller.period - bench_params.period) > 1e-12:
         raise UserInputError(
             f"the control period ({controller_config or CONFIGS / 'controller.toml'}: "
@@ -419,7 +423,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
             scenarios: tuple = (), faults: tuple = (), out_dir: Path | None = None,
             log_format: str = "log", csv: bool = False, rt: bool = False,
             run_config: Path | None = None, controller_config: Path | None = None,
-            bench_config: Path | None = None, plan=None, echo=print) -> RunResult:
+            bench_config: Path | None = None, plan=None, echo=print,
+            firmware: bool = False) -> RunResult:
     """Run bench + controller on one bus and return the summary (see the module docstring).
 
     Raises:
@@ -433,7 +438,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
 
     settings, bench_params, controller, scenario = validate_inputs(
         test=test, diff=diff, scenarios=scenarios, faults=faults, run_config=run_config,
-        controller_config=controller_config, bench_config=bench_config)
+        controller_config=controller_config, bench_config=bench_config, firmware=firmware)
     codecs = load_codecs()
     if plan is None:
         plan = buses.select_bus(interface, channel)
@@ -453,7 +458,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         shutil.copyfile(find_scenario(s), run_dir / f"scenario-{Path(s).stem}.toml")
     diff_name = diff or getattr(getattr(controller, "differentiator", None), "name", None) \
         or "(config)"
-    record = {"test": test, "diff": diff_name, "duration_s": duration, "clock": clock,
+    record = {"test": test, "diff": diff_name, "firmware": firmware, "duration_s": duration,
+              "clock": clock,
               "scenarios": list(scenarios), "faults": list(faults), "rt": rt,
               "bus": plan.as_dict(), "started": stamp, "python": sys.version.split()[0]}
     (run_dir / "run.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -473,7 +479,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                         jitter=run_dir / "jitter.npy", signals=run_dir / "control.npy",
                         summary=run_dir / "control.json", controller_config=controller_config,
                         bench_config=bench_config, run_config=run_config, recovery=recovery,
-                        rt=rt, cpu=1 if rt and (os.cpu_count() or 1) >= 2 else None)
+                        rt=rt, cpu=1 if rt and (os.cpu_count() or 1) >= 2 else None,
+                        firmware=firmware)
     log_path = run_dir / f"frames.{log_format}"
     log_bus = buses.open_bus(plan, receive_buffer_bytes=1 << 22)
     _raise_udp_buffer(log_bus)
@@ -490,7 +497,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         if plan.single_process:
             bench_node, control_node, bus_pair = _in_process_nodes(
                 plan, codecs, bench_params, controller, scenario, settings, clock, duration,
-                run_dir, scenarios, faults, recovery)
+                run_dir, scenarios, faults, recovery, firmware)
             nodes = [bench_node, control_node]
             threads = [threading.Thread(target=bench_node.run, name="bench", daemon=True),
                        threading.Thread(target=control_node.run, name="controller",
@@ -613,7 +620,7 @@ def _wait_controller(procs, threads, limit: float, duration: float, echo,
 
 
 def _in_process_nodes(plan, codecs, bench_params, controller, scenario, settings, clock_name,
-                      duration, run_dir, scenarios, faults, recovery):
+                      duration, run_dir, scenarios, faults, recovery, firmware=False):
     from bench_sim.faults import Scenario, load_scenario, parse_fault_flag
     from bench_sim.process import BenchNode, BenchOptions
     from hil import buses
@@ -636,7 +643,7 @@ def _in_process_nodes(plan, codecs, bench_params, controller, scenario, settings
     node = control_node_from_settings(bus_c, codecs, controller, settings, clock_name, period,
                                       duration, run_dir / "jitter.npy", run_dir / "control.npy",
                                       run_dir / "control.json", recovery, physical=False,
-                                      arm=True)
+                                      arm=True, firmware=firmware)
     return bench, node, (bus_b, bus_c)
 
 

@@ -40,9 +40,12 @@ def _fmt(value, scale=1.0, digits=3):
               help="Gains, differentiator, scenarios (default configs/controller.toml).")
 @click.option("--bench-config", type=click.Path(dir_okay=False, path_type=Path),
               help="Bench parameters (default configs/bench.toml).")
+@click.option("--firmware", is_flag=True, help="Controller node with the C firmware's control "
+              "step (hil.firmware.FirmwareController, built with make -C firmware_ref shared "
+              "when missing); exit 2 before anything starts if it cannot be built.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(test, diff, duration, interface, channel, clock, scenario, fault, out, log_format,
-            csv, rt, run_config, controller_config, bench_config, as_json):
+            csv, rt, run_config, controller_config, bench_config, firmware, as_json):
     """Run the bench simulator and the 1 ms controller as two processes on a CAN bus.
 
     Starts both, waits for both heartbeats, runs the test trajectory, stops both cleanly and
@@ -55,7 +58,8 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
     from hil.launcher import RunError, run_hil, validate_inputs
 
     validate_inputs(test=test, diff=diff, scenarios=scenario, faults=fault, run_config=run_config,
-                    controller_config=controller_config, bench_config=bench_config)
+                    controller_config=controller_config, bench_config=bench_config,
+                    firmware=firmware)
     plan = buses.select_bus(interface, channel)
     if plan.needs_netns:
         click.echo(plan.message, err=True)
@@ -66,7 +70,7 @@ def command(test, diff, duration, interface, channel, clock, scenario, fault, ou
                          channel=channel, clock=clock, scenarios=scenario, faults=fault,
                          out_dir=out, log_format=log_format, csv=csv, rt=rt,
                          run_config=run_config, controller_config=controller_config,
-                         bench_config=bench_config, plan=plan, echo=echo)
+                         bench_config=bench_config, plan=plan, echo=echo, firmware=firmware)
     except RunError as exc:
         raise click.ClickException(str(exc)) from None
     _print(result, as_json)
