@@ -7,16 +7,7 @@ measured in the same run is a pure-Python loop of 1000 float multiply-adds per p
 """
 from __future__ import annotations
 
-import time
-
-
-def _best(fn, repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+from benchmarks import best_time
 
 
 def run(quick: bool = False) -> dict:
@@ -37,7 +28,7 @@ def run(quick: bool = False) -> dict:
             for _ in range(1000):
                 x = x * 0.999 + 1.0
 
-    base = _best(baseline, repeat) / periods
+    base = best_time(baseline, repeat) / periods
 
     plant = Plant(bench)
 
@@ -47,7 +38,7 @@ def run(quick: bool = False) -> dict:
         for k in range(periods):
             step(1.0 if (k // 200) % 2 else -1.0)
 
-    t_plant = _best(plant_only, repeat) / periods
+    t_plant = best_time(plant_only, repeat) / periods
 
     out = {"baseline": "pure-Python loop of 1000 float multiply-adds, per period",
            "baseline_us_per_period": round(base * 1e6, 2),
@@ -64,9 +55,9 @@ def run(quick: bool = False) -> dict:
             for k in range(periods):
                 st(k * period, 1e-6 * (k % 7), mid, mid)
 
-        t_ctl = _best(controller_only, repeat) / periods
-        t_loop = _best(lambda: run_scenario(bench, cfg, "test2", diff, periods * period),
-                       repeat) / periods
+        t_ctl = best_time(controller_only, repeat) / periods
+        t_loop = best_time(lambda: run_scenario(bench, cfg, "test2", diff, periods * period),
+                           repeat) / periods
         out[f"{diff}_controller_us_per_step"] = round(t_ctl * 1e6, 2)
         out[f"{diff}_controller_over_baseline"] = round(t_ctl / base, 3)
         out[f"{diff}_closed_loop_us_per_period"] = round(t_loop * 1e6, 2)

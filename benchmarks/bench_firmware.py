@@ -9,18 +9,9 @@ of several repeats; Python is timed over the same inputs. Also: the per-step cty
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+from benchmarks import best_time
 
 
 def run(quick: bool = False) -> dict:
@@ -47,7 +38,7 @@ def run(quick: bool = False) -> dict:
         for t, y, p1, p2 in rows:
             step(t, y, p1, p2)
 
-    t_py = _best(python_loop, max(1, repeats // 2)) / n
+    t_py = best_time(python_loop, max(1, repeats // 2)) / n
 
     results = {}
     for precision in ("double", "single"):
@@ -57,7 +48,7 @@ def run(quick: bool = False) -> dict:
             fw.reset()
             fw.run_commands(inputs)
 
-        results[precision] = _best(c_loop, repeats) / n
+        results[precision] = best_time(c_loop, repeats) / n
 
     fw = FirmwareController.from_controller(py)
 
@@ -67,14 +58,14 @@ def run(quick: bool = False) -> dict:
         for t, y, p1, p2 in rows:
             step(t, y, p1, p2)
 
-    t_ctypes = _best(ctypes_loop, max(1, repeats // 2)) / n
+    t_ctypes = best_time(ctypes_loop, max(1, repeats // 2)) / n
 
     y = inputs[:, 1].copy()
     diffs = {}
     for name, gains in [("n2od", dict(k0=25.0, k1=35.0)), ("2od", dict(lambdas=(18, 15, 8))),
                         ("st", dict(lambdas=(6, 5))), ("n1od", dict(k0=25.0))]:
         c = FirmwareDifferentiator.make(name, 1e-3, **gains)
-        t_c = _best(lambda c=c: (c.reset(), c.run(y)), repeats) / n
+        t_c = best_time(lambda c=c: (c.reset(), c.run(y)), repeats) / n
         d = make(name, 1e-3, **gains)
         ys = y.tolist()
 
@@ -84,7 +75,7 @@ def run(quick: bool = False) -> dict:
             for v in ys:
                 step(v)
 
-        t_p = _best(p_loop, max(1, repeats // 2)) / n
+        t_p = best_time(p_loop, max(1, repeats // 2)) / n
         diffs[name] = {"c_ns_per_step": round(t_c * 1e9, 1),
                        "python_us_per_step": round(t_p * 1e6, 3),
                        "python_over_c": round(t_p / t_c, 1)}

@@ -15,17 +15,9 @@ the least disturbed); python-can's pass twice (it takes ~10 s in the full size).
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
-
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+from benchmarks import best_time
 
 
 def run(quick: bool = False) -> dict:
@@ -59,9 +51,9 @@ def run(quick: bool = False) -> dict:
         def report():
             build_report(path, specs, use_jitter_log=False)
 
-        t_pycan = _best(python_can, 2)
-        t_parse = _best(parse, 3)
-        t_report = _best(report, 3)
+        t_pycan = best_time(python_can, 2)
+        t_parse = best_time(parse, 3)
+        t_report = best_time(report, 3)
     return {
         "baseline": "iterating python-can's can.LogReader over the same candump -L file "
                     "(no analysis), same run",
