@@ -37,7 +37,8 @@ from hil.report.bitlength import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 from hil.report.logs import FrameLog
 from hil.report.specs import FrameSpec
 
-__all__ = ["ReportOptions", "BusAnalysis", "analyse", "interval_stats", "crc_ok_vector"]
+__all__ = ["ReportOptions", "BusAnalysis", "analyse", "interval_stats", "crc_ok_vector",
+           "frame_crc_vector"]
 
 _CRC_TABLE = np.array(CRC_TABLE, dtype=np.uint8)
 PERCENTILES = (1.0, 50.0, 99.0, 99.9)
@@ -82,15 +83,26 @@ def _crc8_two_byte_table() -> np.ndarray:
 _CRC_TABLE16 = _crc8_two_byte_table()
 
 
-def crc_ok_vector(can_id: np.ndarray, data: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`hil.e2e.crc_ok` for (N,) IDs and (N, 8) data."""
+def frame_crc_vector(can_id, data: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`hil.e2e.frame_crc`: the CRC byte of (N, 8) data (byte 7 not read).
+
+    Args:
+        can_id: (N,) arbitration IDs, or one ID for every row.
+        data: (N, 8) uint8 frame bytes.
+    """
+    can_id = np.asarray(can_id)
     crc = _CRC_TABLE[0xFF ^ (can_id & 0xFF).astype(np.uint8)]
     crc = _CRC_TABLE[crc ^ ((can_id >> 8) & 0xFF).astype(np.uint8)].astype(np.uint16)
     words = np.ascontiguousarray(data).view(">u2").astype(np.uint16)
     for j in range(3):  # bytes 0..5, two at a time
         crc = _CRC_TABLE16.take((crc << 8) ^ words[:, j]).astype(np.uint16)
     crc = _CRC_TABLE[crc ^ data[:, 6]]
-    return (crc ^ CRC_XOR_OUT) == data[:, 7]
+    return crc ^ CRC_XOR_OUT
+
+
+def crc_ok_vector(can_id: np.ndarray, data: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`hil.e2e.crc_ok` for (N,) IDs and (N, 8) data."""
+    return frame_crc_vector(can_id, data) == data[:, 7]
 
 
 def interval_stats(values: np.ndarray) -> dict:

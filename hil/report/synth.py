@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.e2e import seal
+from hil.report.analysis import frame_crc_vector
 
 __all__ = ["Traffic", "Truth", "synth_traffic", "to_messages", "write_candump_fast"]
 
@@ -205,18 +206,6 @@ def write_candump_fast(path: str | Path, timestamp: np.ndarray, can_id: np.ndarr
     return path
 
 
-def crc_vector(can_id: int, data: np.ndarray) -> np.ndarray:
-    """CRC byte (:func:`hil.e2e.frame_crc`) of every row of (N, >=7) data, vectorised."""
-    from hil.e2e import CRC_TABLE, CRC_XOR_OUT
-
-    table = np.array(CRC_TABLE, dtype=np.uint8)
-    crc = np.full(len(data), table[0xFF ^ (can_id & 0xFF)], dtype=np.uint8)
-    crc = table[crc ^ ((can_id >> 8) & 0xFF)]
-    for i in range(7):
-        crc = table[crc ^ data[:, i]]
-    return crc ^ CRC_XOR_OUT
-
-
 def synth_bulk(frames: int, period: float = 1e-3, jitter_std: float = 20e-6,
                drop_probability: float = 1e-4, start: float = 1712345678.0,
                seed: int = 2) -> Traffic:
@@ -233,14 +222,14 @@ def synth_bulk(frames: int, period: float = 1e-3, jitter_std: float = 20e-6,
     t_enc = start + period * k + rng.normal(0, jitter_std, n)
     enc = rng.integers(0, 256, (n, 8), dtype=np.uint8)
     enc[:, 6] = k & 0xFF
-    enc[:, 7] = crc_vector(ENCODER, enc)
+    enc[:, 7] = frame_crc_vector(ENCODER, enc)
     prs = rng.integers(0, 256, (n, 8), dtype=np.uint8)
     prs[:, 6] = k & 0xFF
-    prs[:, 7] = crc_vector(PRESSURES, prs)
+    prs[:, 7] = frame_crc_vector(PRESSURES, prs)
     cmd = rng.integers(0, 256, (n, 8), dtype=np.uint8)
     cmd[:, 3] = enc[:, 6]
     cmd[:, 6] = np.cumsum(keep) & 0xFF
-    cmd[:, 7] = crc_vector(COMMAND, cmd)
+    cmd[:, 7] = frame_crc_vector(COMMAND, cmd)
     t = np.concatenate((t_enc[keep], start + period * k + 20e-6,
                         t_enc[keep] + rng.uniform(150e-6, 450e-6, int(keep.sum()))))
     ids = np.concatenate((np.full(int(keep.sum()), ENCODER), np.full(n, PRESSURES),
