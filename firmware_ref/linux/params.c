@@ -127,15 +127,21 @@ static void assign(ctx_t *c, raw_t *r, hilfw_params *p, const char *key, const c
         }                                                                                     \
         return;                                                                               \
     }
+#define INT(name, dst)                                                                        \
+    if (strcmp(key, name) == 0) {                                                             \
+        if (one(c, key, value, &x) == 0) {                                                    \
+            (dst) = (int32_t)x;                                                               \
+        }                                                                                     \
+        return;                                                                               \
+    }
+#define WORD(name, dst)                                                                       \
+    if (strcmp(key, name) == 0) {                                                             \
+        set_word(c, key, value, (dst), sizeof(dst));                                          \
+        return;                                                                               \
+    }
     NUM("period", p->period)
-    if (strcmp(key, "diff.kind") == 0) {
-        set_word(c, key, value, r->diff_kind, sizeof r->diff_kind);
-        return;
-    }
-    if (strcmp(key, "diff.output") == 0) {
-        set_word(c, key, value, r->diff_output, sizeof r->diff_output);
-        return;
-    }
+    WORD("diff.kind", r->diff_kind)
+    WORD("diff.output", r->diff_output)
     NUM("diff.order", r->diff_order)
     NUM("diff.k0", r->k0)
     NUM("diff.k1", r->k1)
@@ -143,10 +149,7 @@ static void assign(ctx_t *c, raw_t *r, hilfw_params *p, const char *key, const c
     LIST("diff.lambdas", r->lambdas, r->n_lambdas, 6)
     LIST("diff.lambda_init", r->lambda_init, r->n_lambda_init, 3)
     LIST("diff.lambda_max", r->lambda_max, r->n_lambda_max, 3)
-    if (strcmp(key, "traj.kind") == 0) {
-        set_word(c, key, value, r->traj_kind, sizeof r->traj_kind);
-        return;
-    }
+    WORD("traj.kind", r->traj_kind)
     NUM("traj.amplitude", r->amplitude)
     NUM("traj.frequency", r->frequency)
     NUM("traj.ramp_time", r->ramp_time)
@@ -169,12 +172,8 @@ static void assign(ctx_t *c, raw_t *r, hilfw_params *p, const char *key, const c
     NUM("watchdog.pressure_min_pa", p->watchdog.pressure_min_pa)
     NUM("watchdog.pressure_max_pa", p->watchdog.pressure_max_pa)
     NUM("watchdog.auto_rearm_s", p->watchdog.auto_rearm_s)
-    if (strcmp(key, "watchdog.max_consecutive_misses") == 0) {
-        if (one(c, key, value, &x) == 0) {
-            p->watchdog.max_consecutive_misses = (int32_t)x;
-        }
-        return;
-    }
+    NUM("watchdog.max_tracking_error_m", p->watchdog.max_tracking_error_m)
+    INT("watchdog.max_consecutive_misses", p->watchdog.max_consecutive_misses)
     if (strcmp(key, "watchdog.recovery") == 0) {
         char w[16] = "";
         set_word(c, key, value, w, sizeof w);
@@ -185,17 +184,14 @@ static void assign(ctx_t *c, raw_t *r, hilfw_params *p, const char *key, const c
         }
         return;
     }
-    if (strcmp(key, "node.arm_after") == 0) {
-        if (one(c, key, value, &x) == 0) {
-            p->node.arm_after = (int32_t)x;
-        }
-        return;
-    }
+    INT("node.arm_after", p->node.arm_after)
     NUM("node.ramp_in_s", p->node.ramp_in_s)
     NUM("node.ramp_in_threshold_m", p->node.ramp_in_threshold_m)
     NUM("node.soft_limit_m", p->node.soft_limit_m)
     NUM("node.bench_heartbeat_timeout_s", p->node.bench_heartbeat_timeout_s)
 #undef NUM
+#undef INT
+#undef WORD
 #undef LIST
     complain(c, key, "unknown key");
 }
