@@ -43,8 +43,8 @@ import can
 
 from hil.errors import UserInputError
 from hil.frames import (ACCEPTED, EXTENDED_ID, FD_FRAME, REASONS, REMOTE, REPEATED, STALE,
-                        WRONG_LENGTH, SignalSpec, _FORMAT, _Scaling, _check_signal, _raw_limits,
-                        _to_raw)
+                        WRONG_LENGTH, ReasonCounts, SignalSpec, _FORMAT, _Scaling, _check_signal,
+                        _raw_limits, _to_raw)
 from hil.paths import CONFIGS
 
 __all__ = ["CANOPEN_DBC", "CanopenProfile", "PdoCodec", "PdoGuard", "SyncGuard",
@@ -286,7 +286,7 @@ def load_canopen_codecs(dbc_path: str | Path | None = None, *, encoder_node: int
     return CanopenProfile(path, codecs, database, nodes)
 
 
-class PdoGuard:
+class PdoGuard(ReasonCounts):
     """Checks and counts one PDO COB-ID; freshness per SYNC cycle (see the module docstring).
 
     Rules: remote -> ``remote``; CAN FD -> ``fd``; 29-bit ID -> ``extended_id``; length not the
@@ -351,16 +351,9 @@ class PdoGuard:
             self.extra += n - 1
         return True
 
-    @property
-    def accepted(self) -> int:
-        return self._counts[ACCEPTED]
-
-    @property
-    def rejected(self) -> int:
-        return sum(self._counts) - self._counts[ACCEPTED]
-
     def counts(self) -> dict[str, int]:
-        out = dict(zip(REASONS, self._counts))
+        """Counters by reason, plus ``missed``, ``extra`` and ``cycles`` (for summaries)."""
+        out = self._counts_by_reason()
         out["missed"] = self.missed
         out["extra"] = self.extra
         out["cycles"] = self.cycles

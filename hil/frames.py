@@ -58,8 +58,8 @@ from hil.errors import UserInputError
 from hil.paths import DBC_FILE
 
 __all__ = [
-    "SignalSpec", "MessageCodec", "FrameCodecs", "load_codecs", "FrameGuard", "Dispatcher",
-    "REASONS", "ACCEPTED", "WRONG_LENGTH", "BAD_CRC", "REPEATED", "STALE", "LATE", "REMOTE",
+    "SignalSpec", "MessageCodec", "FrameCodecs", "load_codecs", "ReasonCounts", "FrameGuard",
+    "Dispatcher", "REASONS", "ACCEPTED", "WRONG_LENGTH", "BAD_CRC", "REPEATED", "STALE", "LATE", "REMOTE",
     "FD_FRAME", "EXTENDED_ID", "FRAME_LENGTH",
 ]
 
@@ -474,7 +474,29 @@ REASONS = ("accepted", "wrong_length", "bad_crc", "repeated", "stale", "late", "
            "extended_id")
 
 
-class FrameGuard:
+class ReasonCounts:
+    """Frames counted by reason code (``_counts[code]``, a list as long as :data:`REASONS`).
+
+    The part every guard shares, so that :class:`Dispatcher` and summaries read them alike.
+    """
+
+    __slots__ = ()
+
+    @property
+    def accepted(self) -> int:
+        """Number of accepted frames."""
+        return self._counts[ACCEPTED]
+
+    @property
+    def rejected(self) -> int:
+        """Number of rejected frames (all reasons)."""
+        return sum(self._counts) - self._counts[ACCEPTED]
+
+    def _counts_by_reason(self) -> dict[str, int]:
+        return dict(zip(REASONS, self._counts))
+
+
+class FrameGuard(ReasonCounts):
     """E2E check of one expected frame ID: classifies and counts every frame given to it.
 
     Rules, in this order (the first that applies decides; see docs/frames.md):
@@ -604,19 +626,9 @@ class FrameGuard:
         counts[ACCEPTED] += 1
         return ACCEPTED
 
-    @property
-    def accepted(self) -> int:
-        """Number of accepted frames."""
-        return self._counts[ACCEPTED]
-
-    @property
-    def rejected(self) -> int:
-        """Number of rejected frames (all reasons)."""
-        return sum(self._counts) - self._counts[ACCEPTED]
-
     def counts(self) -> dict[str, int]:
         """Counters by reason, plus ``lost``, ``skips`` and ``resyncs`` (for summaries)."""
-        out = dict(zip(REASONS, self._counts))
+        out = self._counts_by_reason()
         out["lost"] = self.lost
         out["skips"] = self.skips
         out["resyncs"] = self.resyncs
