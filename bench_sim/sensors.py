@@ -25,7 +25,21 @@ from bench_sim.params import BenchParams
 __all__ = ["Encoder", "PressureSensor", "Accelerometer", "BenchSensors", "sensors_from_params"]
 
 
-class Encoder:
+class _NoisySensor:
+    """White noise of ``noise_std`` from a :class:`random.Random` seeded with ``seed``, and the
+    output step ``resolution``; :meth:`reset` restarts the noise sequence from the seed."""
+
+    def __init__(self, resolution: float, noise_std: float, seed: int):
+        self.resolution = float(resolution)
+        self.noise_std = float(noise_std)
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = random.Random(self.seed)
+
+
+class Encoder(_NoisySensor):
     """Linear position encoder.
 
     Args:
@@ -37,13 +51,7 @@ class Encoder:
     def __init__(self, resolution: float = 1.0e-6, noise_std: float = 0.0, seed: int = 0):
         if not resolution > 0.0:
             raise ValueError(f"encoder resolution must be > 0 m, got {resolution!r}")
-        self.resolution = float(resolution)
-        self.noise_std = float(noise_std)
-        self.seed = seed
-        self._rng = random.Random(seed)
-
-    def reset(self) -> None:
-        self._rng = random.Random(self.seed)
+        super().__init__(resolution, noise_std, seed)
 
     def sample(self, position: float) -> float:
         """Measured position, m, for the true ``position`` (m)."""
@@ -52,7 +60,7 @@ class Encoder:
         return round(position / self.resolution) * self.resolution
 
 
-class PressureSensor:
+class PressureSensor(_NoisySensor):
     """Pressure transducer with an ADC.
 
     Args:
@@ -68,13 +76,7 @@ class PressureSensor:
             raise ValueError("pressure sensor range_max must be above range_min")
         self.range_min = float(range_min)
         self.range_max = float(range_max)
-        self.resolution = float(resolution)
-        self.noise_std = float(noise_std)
-        self.seed = seed
-        self._rng = random.Random(seed)
-
-    def reset(self) -> None:
-        self._rng = random.Random(self.seed)
+        super().__init__(resolution, noise_std, seed)
 
     def sample(self, pressure: float) -> float:
         """Measured pressure, Pa, for the true ``pressure`` (Pa)."""
@@ -87,7 +89,7 @@ class PressureSensor:
         return round(pressure / self.resolution) * self.resolution
 
 
-class Accelerometer:
+class Accelerometer(_NoisySensor):
     """Accelerometer with a range-relative accuracy (the paper's +-100 g, +-2 %).
 
     Args:
@@ -103,13 +105,10 @@ class Accelerometer:
                  resolution: float = 1.0e-4, seed: int = 0):
         self.range = float(range)
         self.accuracy = float(accuracy)
-        self.noise_std = float(noise_std)
-        self.resolution = float(resolution)
-        self.seed = seed
-        self.reset()
+        super().__init__(resolution, noise_std, seed)
 
     def reset(self) -> None:
-        self._rng = random.Random(self.seed)
+        super().reset()
         self.offset = self._rng.uniform(-self.accuracy, self.accuracy) * self.range
 
     def sample(self, acceleration: float) -> float:
