@@ -32,13 +32,16 @@ def run(quick: bool = False) -> dict:
 
     py = Controller.from_config(cfg, bench, cfg.scenario("test2").trajectory)
 
-    def python_loop():
-        py.reset()
-        step = py.step
-        for t, y, p1, p2 in rows:
-            step(t, y, p1, p2)
+    def stepping(ctl):
+        """A loop calling ``ctl.step`` once per recorded input row (the 1 ms path's calls)."""
+        def loop():
+            ctl.reset()
+            step = ctl.step
+            for t, y, p1, p2 in rows:
+                step(t, y, p1, p2)
+        return loop
 
-    t_py = best_time(python_loop, max(1, repeats // 2)) / n
+    t_py = best_time(stepping(py), max(1, repeats // 2)) / n
 
     results = {}
     for precision in ("double", "single"):
@@ -51,14 +54,7 @@ def run(quick: bool = False) -> dict:
         results[precision] = best_time(c_loop, repeats) / n
 
     fw = FirmwareController.from_controller(py)
-
-    def ctypes_loop():
-        fw.reset()
-        step = fw.step
-        for t, y, p1, p2 in rows:
-            step(t, y, p1, p2)
-
-    t_ctypes = best_time(ctypes_loop, max(1, repeats // 2)) / n
+    t_ctypes = best_time(stepping(fw), max(1, repeats // 2)) / n
 
     y = inputs[:, 1].copy()
     diffs = {}
