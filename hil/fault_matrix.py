@@ -528,9 +528,10 @@ def commands_out_of_range(log, rated_voltage_v: float, exclude: Iterable[bytes] 
 
     A command counts as out of range when its CRC or length is bad, ``|Voltage|`` exceeds the
     rating, or it is not 0 V with ``Enable = 0`` while the controller is not in RUN. The state is
-    the one of the controller's latest heartbeat in the log; a command immediately followed by a
-    heartbeat with a new state belongs to that new state (the controller sends its cycle's command
-    first, then the heartbeat of the state change).
+    the one of the controller's latest heartbeat in the log. A command immediately followed by a
+    heartbeat with a new state was sent during the transition (the controller sends its cycle's
+    command, then the heartbeat of a state change that happened before the send, when arming or
+    on a timeout, or after it, on a deadline miss): it is allowed if either state allows it.
 
     Args:
         log: a :class:`hil.report.logs.FrameLog`.
@@ -561,7 +562,11 @@ def commands_out_of_range(log, rated_voltage_v: float, exclude: Iterable[bytes] 
             if len(data) == 8 and e2e.crc_ok(hb_id, data):
                 new_state = data[0]
                 if pending is not None:
-                    _judge(pending, new_state, out, codecs, rated_voltage_v)
+                    # The state changed around this command: into RUN before it is sent
+                    # (arming), out of RUN before it (a timeout) or after it (a deadline miss
+                    # found once it was sent). It is allowed if either state allows it.
+                    either = STATE_RUN if STATE_RUN in (state, new_state) else new_state
+                    _judge(pending, either, out, codecs, rated_voltage_v)
                     pending = None
                 state = new_state
             continue
