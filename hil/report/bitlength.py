@@ -98,9 +98,6 @@ def _stuff_tables(width: int) -> tuple[np.ndarray, np.ndarray]:
 
 _STUFF8_NEXT, _STUFF8_COUNT = _stuff_tables(8)
 _STUFF7_NEXT, _STUFF7_COUNT = _stuff_tables(7)
-# one flat table for the hot loop: index state * 256 + byte -> next_state << 2 | stuff bits (<= 2)
-assert _STUFF8_COUNT.max() <= 3
-_STUFF8_PACKED = ((_STUFF8_NEXT.astype(np.uint16) << 2) | _STUFF8_COUNT).astype(np.uint16).ravel()
 
 
 def _two_byte_tables() -> tuple[np.ndarray, np.ndarray]:
