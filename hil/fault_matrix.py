@@ -113,7 +113,7 @@ CASES: tuple[Case, ...] = (
          (f"drop,frame=EncoderPosition,start_s={ONSET_S},duration_s=0.05",), recovery="auto",
          fault_code="ENCODER_TIMEOUT", bound="encoder_timeout_s"),
     Case("encoder-freeze", "encoder value frozen from 0.5 s (counter and CRC still valid)",
-         "FAULT (stuck sensor), 0 V", "controller_fault",
+         "FAULT (tracking error / stuck sensor), 0 V; latched", "controller_fault",
          (f"freeze_encoder,start_s={ONSET_S}",), fault_code=None, bound=None),
     Case("encoder-late", "EncoderPosition frames delayed by 5 ms for 0.2 s",
          "FAULT ENCODER_TIMEOUT (the gap), 0 V within encoder_timeout_s; latched",
@@ -872,9 +872,16 @@ def _judge_controller_fault(case, row, control, bench, summaries, log, settings,
                 problems.append(f"back to RUN after {healthy_s:.3f} s, before auto_rearm_s")
     elif back is not None:
         problems.append(f"left FAULT {back * period:.3f} s later although recovery = latched")
+    if centred is not None:
+        # How far the piston really was from what the controller read when the spool centred.
+        gap = np.abs(bench["y"][onset:centred + 1] - bench["y_meas"][onset:centred + 1])
+        row["max_true_minus_measured_m"] = float(gap.max()) if len(gap) else 0.0
     row["measured"] = (f"FAULT {code} {ctl_fault_s * 1e3:.1f} ms after the last good frame; "
                        f"spool centred {row['reaction_s'] * 1e3:.1f} ms after it"
                        if row["reaction_s"] is not None else f"FAULT {code}")
+    if case.name == "encoder-freeze" and "max_true_minus_measured_m" in row:
+        row["measured"] += (f"; the piston was {row['max_true_minus_measured_m'] * 1e3:.1f} mm "
+                            f"from the frozen reading by then")
     if recovers and "recovered_after_s" in row:
         row["measured"] += f"; RUN again after {row['recovered_after_s']:.3f} s"
     elif back is None:

@@ -24,8 +24,6 @@ from hil.fault_matrix import CASES
 ROOT = Path(__file__).resolve().parents[1]
 BY_NAME = {c.name: c for c in CASES}
 
-GAP_FREEZE = ("no stuck-sensor detection: a frozen encoder value with a live counter and valid "
-              "CRC passes every check (hil/rt/states.py); the piston runs away (~30 mm error)")
 GAP_REPLAY = ("FrameGuard resynchronises on 3 consecutive in-sequence stale frames "
               "(hil/frames.py, resync_after=3): a burst of 3 replayed frames takes the stream over")
 
@@ -78,9 +76,13 @@ def test_latched_fault_stays_and_auto_recovery_waits(matrix):
     _ok(auto)
 
 
-@pytest.mark.xfail(strict=True, reason=GAP_FREEZE)
 def test_frozen_encoder_is_detected(matrix):
-    _ok(matrix["encoder-freeze"])
+    """A frozen value with live counter and CRC passes E2E: the supervisor's tracking-error
+    check (``[watchdog] max_tracking_error_m``) is what trips, once the error has grown."""
+    row = matrix["encoder-freeze"]
+    assert row["fault_code"] == "TRACKING_ERROR", row["measured"]
+    assert row["reaction_s"] is not None and row["reaction_s"] < 0.5
+    _ok(row)
 
 
 def test_duplicates_and_single_bad_frames_are_rejected_and_counted(matrix):
