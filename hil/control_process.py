@@ -14,7 +14,8 @@ is 0 V with ``Enable = 0`` (spool centred). Arming: after ``arm_after`` consecut
 fresh, plausible sensor frames the controller arms by itself on a simulator bus; on a physical
 interface it needs ``arm=True`` (``hil control --arm``). When armed away from the reference's
 start position it ramps in (a smooth step over ``ramp_in_s``) before the trajectory starts.
-Soft stroke limits (``soft_limit_m``) trip ``SOFT_LIMIT`` before the end stops.
+Soft stroke limits (``soft_limit_m``) trip ``SOFT_LIMIT`` before the end stops; a tracking error
+beyond ``max_tracking_error_m`` ([watchdog]) trips ``TRACKING_ERROR``.
 
 The loop never allocates what it can preallocate: the outgoing ``can.Message`` objects are
 reused, records are stores into preallocated memory maps, there is no ``logging`` and no lock.
@@ -546,6 +547,7 @@ class ControlNode:
             t_ref = (now - self.arm_ns) * 1e-9 if active else math.nan
             if active:
                 u = sup.output(ctrl.step(t_ref, y, p1, p2), now, cycle)
+                sup.tracking(y - ctrl.y_ref, now, cycle)  # a trip here sends 0 V this cycle
             else:
                 u = 0.0
             enable = 1 if sup.active else 0

@@ -160,6 +160,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hilfw_sup_rearm": (b, [vp, ctypes.c_int64, ctypes.c_int64]),
         "hilfw_sup_trip": (b, [vp, i32, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]),
         "hilfw_sup_stop": (None, [vp, ctypes.c_int64, ctypes.c_int64]),
+        "hilfw_sup_tracking": (b, [vp, d, ctypes.c_int64, ctypes.c_int64]),
         "hilfw_node_sizeof": (size, []),
         "hilfw_node_init_d": (None, [vp, vp, dp, dp]),
         "hilfw_node_run": (None, [vp, i64p, dp, size, dp]),
@@ -606,7 +607,7 @@ def _sup_vector(c) -> ctypes.Array:
     return _doubles([c.encoder_timeout_s, c.pressure_timeout_s, c.position_min_m,
                      c.position_max_m, c.pressure_min_pa, c.pressure_max_pa,
                      c.max_consecutive_misses, 1.0 if c.recovery == "auto" else 0.0,
-                     c.auto_rearm_s])
+                     c.auto_rearm_s, c.max_tracking_error_m])
 
 
 class FirmwareSupervisor:
@@ -638,6 +639,9 @@ class FirmwareSupervisor:
 
     def stop(self, now_ns: int, cycle: int = 0) -> None:
         self.lib.hilfw_sup_stop(self._state, now_ns, cycle)
+
+    def tracking(self, error_m: float, now_ns: int, cycle: int = 0) -> bool:
+        return self.lib.hilfw_sup_tracking(self._state, error_m, now_ns, cycle)
 
     def status(self) -> dict:
         """state, fault, detail, active, consecutive_misses, n_events (ints)."""
@@ -779,7 +783,7 @@ def params_text(controller, watchdog=None, options=None) -> str:
     lines.append("")
     w = watchdog or WatchdogConfig()
     for key in ("encoder_timeout_s", "pressure_timeout_s", "position_min_m", "position_max_m",
-                "pressure_min_pa", "pressure_max_pa", "auto_rearm_s"):
+                "pressure_min_pa", "pressure_max_pa", "auto_rearm_s", "max_tracking_error_m"):
         lines.append(f"watchdog.{key} = {num(getattr(w, key))}")
     lines.append(f"watchdog.max_consecutive_misses = {int(w.max_consecutive_misses)}")
     lines.append(f"watchdog.recovery = {w.recovery}")

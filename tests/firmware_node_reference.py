@@ -93,7 +93,11 @@ class PythonNodeReference:
                      (wake - self.bench_hb_seen_ns) // 1_000_000)
             active = False
         t_ref = (wake - self.arm_ns) * 1e-9 if active else math.nan
-        u = sup.output(ctrl.step(t_ref, y, p1, p2), wake, cycle) if active else 0.0
+        if active:
+            u = sup.output(ctrl.step(t_ref, y, p1, p2), wake, cycle)
+            sup.tracking(y - ctrl.y_ref, wake, cycle)
+        else:
+            u = 0.0
         enable = 1 if sup.active else 0
         if not enable:
             u = 0.0

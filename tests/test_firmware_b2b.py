@@ -253,6 +253,20 @@ def _node_inputs(result, rng):
     return times, v
 
 
+def _node_b2b(py_ctl, watchdog, options, times, inputs, what="", lockstep=False):
+    """Run the C node and the Python reference node on the same per-cycle inputs, assert that the
+    first 18 outputs agree on every cycle (:func:`assert_close`), return (C, Python) outputs."""
+    node = FirmwareNode(FirmwareController.from_controller(py_ctl), watchdog, options,
+                        lockstep=lockstep)
+    got = node.run(times, inputs)
+    ref = PythonNodeReference(py_ctl, watchdog, options, lockstep=lockstep)
+    expected = np.array([ref.cycle(int(w), int(c), *row) for (w, c), row in zip(times, inputs)],
+                        dtype=float)
+    for i, name in enumerate(NODE_OUTPUTS[:18]):
+        assert_close(got[:, i], expected[:, i], f"node output {name}{what}")
+    return got, expected
+
+
 @pytest.mark.parametrize("recovery", ["auto", "latched"])
 def test_node_with_watchdog_trips_b2b(recording, bench, recovery):
     s = recording[0]
@@ -261,15 +275,7 @@ def test_node_with_watchdog_trips_b2b(recording, bench, recovery):
     options = ControlOptions(soft_limit_m=None)
     times, values = _node_inputs(r, np.random.default_rng(4))
     py_ctl = Controller.from_config(s["cfg"], bench, s["trajectory"], s["diff"])
-    fw_ctl = FirmwareController.from_controller(py_ctl)
-    node = FirmwareNode(fw_ctl, watchdog, options)
-    got = node.run(times, values)
-    ref = PythonNodeReference(py_ctl, watchdog, options)
-    expected = np.array([ref.cycle(int(w), int(c), *row) for (w, c), row in zip(times, values)],
-                        dtype=float)
-    names = NODE_OUTPUTS[:18]
-    for i, name in enumerate(names):
-        assert_close(got[:, i], expected[:, i], f"node output {name} ({recovery})")
+    got, expected = _node_b2b(py_ctl, watchdog, options, times, values, f" ({recovery})")
     faults = set(expected[:, 3].astype(int))
     states = set(expected[:, 2].astype(int))
     assert State.FAULT in states and State.RUN in states
@@ -308,17 +314,54 @@ def test_node_ramp_in_and_soft_limit_b2b(recording, bench):
     v[:, 6] = -1
     v[5000:5003, 1] = 0.025            # beyond the soft limit
     py_ctl = Controller.from_config(s["cfg"], bench, s["trajectory"], s["diff"])
-    node = FirmwareNode(FirmwareController.from_controller(py_ctl), watchdog, options,
-                        lockstep=True)
-    got = node.run(times, v)
-    ref = PythonNodeReference(py_ctl, watchdog, options, lockstep=True)
-    expected = np.array([ref.cycle(int(w), int(c), *row) for (w, c), row in zip(times, v)],
-                        dtype=float)
-    for i, name in enumerate(NODE_OUTPUTS[:18]):
-        assert_close(got[:, i], expected[:, i], f"node output {name}")
+    _, expected = _node_b2b(py_ctl, watchdog, options, times, v, lockstep=True)
     assert FaultCode.SOFT_LIMIT in set(expected[:, 3].astype(int))
     armed = np.nonzero(expected[:, 2] == State.RUN)[0][0]
     assert expected[armed, 11] == pytest.approx(v[armed, 1], abs=1e-12)  # y_ref starts at y
+
+
+@pytest.mark.parametrize("recovery", ["auto", "latched"])
+def test_node_tracking_error_b2b(recording, bench, recovery):
+    """max_tracking_error_m: the recorded closed loop replayed in step with the node's reference
+    (so |y - y_ref| is the loop's own 0.1 mm), then offsets of 4.9 mm (no trip) and 5.2 mm
+    (TRACKING_ERROR); C and Python agree bit for bit on every cycle, trips and recovery included."""
+    s = recording[0]  # test 2, N2OD, sensor noise
+    r = s["result"]
+    n = 7000
+    watchdog = WatchdogConfig(recovery=recovery, max_tracking_error_m=5e-3)
+    options = ControlOptions(soft_limit_m=None)
+    arm = options.arm_after - 1  # the cycle that arms: t_ref = 0 there
+    k = np.clip(np.arange(n) - arm, 0, None)
+    times = np.column_stack([np.arange(n, dtype=np.int64) * 1_000_000,
+                             np.arange(n, dtype=np.int64)])
+    v = np.zeros((n, len(NODE_INPUTS)))
+    cols = {name: i for i, name in enumerate(NODE_INPUTS)}
+    v[:, cols["enc_new"]] = v[:, cols["prs_new"]] = 1
+    v[:, cols["y"]] = r["y_meas"][k]
+    v[:, cols["p1"]] = r["p1_meas"][k]
+    v[:, cols["p2"]] = r["p2_meas"][k]
+    v[:, cols["bench_hb_state"]] = -1
+    v[2000:2003, cols["y"]] += 4.9e-3                              # inside the bound
+    v[4000, cols["y"]] += 5.2e-3                                   # -> TRACKING_ERROR
+    py_ctl = Controller.from_config(s["cfg"], bench, s["trajectory"], s["diff"])
+    got, expected = _node_b2b(py_ctl, watchdog, options, times, v, f" ({recovery})",
+                              lockstep=True)
+    state, fault = expected[:, 2].astype(int), expected[:, 3].astype(int)
+    assert expected[arm, 5] == 0.0 and np.all(state[arm:4000] == State.RUN)  # 4.9 mm: no trip
+    e = v[arm:4000, cols["y"]] - expected[arm:4000, 11]
+    assert np.abs(e[:1980]).max() < 0.2e-3 and np.abs(e).max() > 4.8e-3
+    assert state[4000] == State.FAULT and fault[4000] == FaultCode.TRACKING_ERROR
+    assert expected[4000, 4] == int(abs(v[4000, cols["y"]] - expected[4000, 11]) * 1e4)  # 0.1 mm
+    assert 50 <= expected[4000, 4] <= 54 and got[4000, 0] == 0.0 and got[4000, 1] == 0  # 0 V now
+    if recovery == "latched":
+        assert np.all(state[4000:] == State.FAULT) and np.all(got[4000:, 0] == 0.0)
+    else:
+        # 0.2 s healthy, then re-armed (the reference restarts with a ramp-in from y, which this
+        # open-loop replay of the recording does not follow: it trips again, and so on)
+        rearmed = np.flatnonzero((state[1:] == State.RUN) & (state[:-1] == State.FAULT)) + 1
+        tripped = np.flatnonzero((state[1:] == State.FAULT) & (state[:-1] == State.RUN)) + 1
+        assert rearmed[0] == 4201  # healthy from the first check after the trip (cycle 4001)
+        assert len(tripped) >= 5 and set(fault[tripped]) == {FaultCode.TRACKING_ERROR}
 
 
 def test_single_precision_within_stated_bounds(recording, bench):

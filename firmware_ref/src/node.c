@@ -131,6 +131,7 @@ void hilfw_node_cycle(hilfw_node *n, int64_t wake_ns, int64_t cycle)
         u = hilfw_sup_output(sup, hilfw_ctl_step(&n->ctl, (hilfw_real)n->t_ref, (hilfw_real)n->y,
                                                  (hilfw_real)n->p1, (hilfw_real)n->p2),
                              wake_ns, cycle);
+        hilfw_sup_tracking(sup, n->y - (double)n->ctl.y_ref, wake_ns, cycle);
     } else {
         u = HILFW_R(0.0);
     }

@@ -176,6 +176,7 @@ void hilfw_sup_init_d(hilfw_supervisor *s, const double cfg[HILFW_SUP_N_CONFIG])
     c.max_consecutive_misses = (int32_t)cfg[6];
     c.auto_recovery = cfg[7] != 0.0;
     c.auto_rearm_s = cfg[8];
+    c.max_tracking_error_m = cfg[9];
     hilfw_sup_init(s, &c);
 }
 

@@ -12,6 +12,7 @@ void hilfw_sup_default_config(hilfw_sup_config *c)
     c->pressure_min_pa = -1e5;
     c->pressure_max_pa = 300e5;
     c->max_consecutive_misses = 10;
+    c->max_tracking_error_m = 0.0;
     c->auto_recovery = false;
     c->auto_rearm_s = 0.2;
 }
@@ -142,6 +143,19 @@ void hilfw_sup_deadline(hilfw_supervisor *s, int64_t now_ns, int64_t cycle, bool
     } else {
         s->consecutive_misses = 0;
     }
+}
+
+bool hilfw_sup_tracking(hilfw_supervisor *s, double error_m, int64_t now_ns, int64_t cycle)
+{
+    const double limit = s->config.max_tracking_error_m;
+    if (s->active && limit > 0.0 && (error_m > limit || error_m < -limit)) {
+        double m = fabs(error_m);
+        if (m > 6.5535) {
+            m = 6.5535;
+        }
+        hilfw_sup_trip(s, HILFW_FAULT_TRACKING_ERROR, now_ns, cycle, (int64_t)(m * 1e4));
+    }
+    return s->active;
 }
 
 hilfw_real hilfw_sup_output(hilfw_supervisor *s, hilfw_real u, int64_t now_ns, int64_t cycle)

@@ -380,6 +380,27 @@ HILFW_TEST(supervisor_transitions)
     HILFW_CHECK(!hilfw_sup_trip(&s, HILFW_FAULT_BENCH_FAULT, 908 * ms, 908, 0));
 }
 
+HILFW_TEST(supervisor_tracking_error)
+{
+    hilfw_supervisor s;
+    hilfw_sup_config cfg;
+    const int64_t ms = 1000000;
+    hilfw_sup_default_config(&cfg);
+    hilfw_sup_init(&s, &cfg);
+    hilfw_sup_arm(&s, 0, 0);
+    HILFW_CHECK(hilfw_sup_tracking(&s, 1.0, ms, 1)); /* off by default */
+    cfg.max_tracking_error_m = 5e-3;
+    hilfw_sup_init(&s, &cfg);
+    HILFW_CHECK(!hilfw_sup_tracking(&s, 1.0, ms, 1) && s.state == HILFW_STATE_INIT); /* not RUN */
+    hilfw_sup_arm(&s, 0, 0);
+    HILFW_CHECK(hilfw_sup_tracking(&s, 5e-3, ms, 1) && hilfw_sup_tracking(&s, -5e-3, ms, 1));
+    HILFW_CHECK(hilfw_sup_tracking(&s, NAN, ms, 1)); /* non-finite output is guarded elsewhere */
+    HILFW_CHECK(!hilfw_sup_tracking(&s, -6.25e-3, 2 * ms, 2));
+    HILFW_CHECK(s.state == HILFW_STATE_FAULT && s.fault == HILFW_FAULT_TRACKING_ERROR);
+    HILFW_CHECK(s.detail == 62u); /* 0.1 mm */
+    HILFW_CHECK(s.last_event_ns == 2 * ms && s.last_event_cycle == 2);
+}
+
 HILFW_TEST(supervisor_auto_recovery_and_deadlines)
 {
     hilfw_supervisor s;
@@ -453,6 +474,7 @@ void run_control_tests(void)
     HILFW_RUN(law_saturates);
     HILFW_RUN(controller_guards_nonfinite_inputs);
     HILFW_RUN(supervisor_transitions);
+    HILFW_RUN(supervisor_tracking_error);
     HILFW_RUN(supervisor_auto_recovery_and_deadlines);
     HILFW_RUN(node_arms_after_plausible_frames_and_ramps_in);
 }

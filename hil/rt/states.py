@@ -21,7 +21,8 @@ Leaving FAULT (``recovery`` option):
 Triggers, checked every cycle by :meth:`Supervisor.check` (a handful of comparisons, no allocation):
 encoder timeout, pressure timeout, implausible position (outside ``position_limits``), implausible
 pressure (outside ``pressure_limits``), too many consecutive missed deadlines, a fault/emergency
-frame from the bench (:meth:`Supervisor.trip` with ``BENCH_FAULT``), a non-finite control output.
+frame from the bench (:meth:`Supervisor.trip` with ``BENCH_FAULT``), a non-finite control output,
+and (:meth:`Supervisor.tracking`, after the control step) a tracking error beyond a bound.
 """
 from __future__ import annotations
 
@@ -58,6 +59,7 @@ class FaultCode(IntEnum):
     SOFT_LIMIT = 9
     OPERATOR_STOP = 10
     HEARTBEAT_LOST = 11
+    TRACKING_ERROR = 12
 
 
 #: Schema of the ``[watchdog]`` table of configs/run.toml (validated with hil.config).
@@ -76,6 +78,9 @@ WATCHDOG_SCHEMA = {
                              doc="pressures above this are implausible (transducer fault)"),
     "max_consecutive_misses": Field(int, min=1, default=10,
                                     doc="this many late cycles in a row trips DEADLINE_MISSES"),
+    "max_tracking_error_m": Field(float, unit="m", min=0.0, default=0.0,
+                                  doc="while RUN, |measured - reference position| beyond this "
+                                      "trips TRACKING_ERROR; 0 = off"),
     "recovery": Field(str, choices=("latched", "auto"), default="latched",
                       doc="how FAULT is left: latched until re-armed, or automatic"),
     "auto_rearm_s": Field(float, unit="s", min=0.0, default=0.2,
@@ -94,6 +99,7 @@ class WatchdogConfig:
     pressure_min_pa: float = -1e5
     pressure_max_pa: float = 300e5
     max_consecutive_misses: int = 10
+    max_tracking_error_m: float = 0.0
     recovery: str = "latched"
     auto_rearm_s: float = 0.2
 
@@ -150,6 +156,7 @@ class Supervisor:
         self._prs_timeout_ns = int(c.pressure_timeout_s * 1e9)
         self._rearm_ns = int(c.auto_rearm_s * 1e9)
         self._auto = c.recovery == "auto"
+        self._max_tracking_m = float(c.max_tracking_error_m)
         self.state = State.INIT
         self.fault = FaultCode.NONE
         self.detail = 0
@@ -253,6 +260,26 @@ class Supervisor:
                           f"{self.consecutive_misses} consecutive missed deadlines")
         else:
             self.consecutive_misses = 0
+
+    def tracking(self, error_m: float, now_ns: int, cycle: int) -> bool:
+        """While RUN: a tracking error beyond ``max_tracking_error_m`` trips TRACKING_ERROR.
+
+        Catches what no sensor trigger sees: a loop that stays inside the stroke but no longer
+        follows its reference (e.g. a limit cycle at the valve's saturation).
+
+        Args:
+            error_m: measured position minus the reference (ramp-in included) of this cycle (m).
+            now_ns: the cycle's planned tick (ns). cycle: cycle number.
+
+        Returns:
+            True if still RUN (the command may be applied).
+        """
+        limit = self._max_tracking_m
+        if self.active and limit > 0.0 and (error_m > limit or error_m < -limit):
+            self.trip(FaultCode.TRACKING_ERROR, now_ns, cycle,
+                      int(min(abs(error_m), 6.5535) * 1e4),
+                      f"tracking error {error_m * 1e3:.2f} mm beyond {limit * 1e3:g} mm")
+        return self.active
 
     def output(self, u: float, now_ns: int, cycle: int) -> float:
         """Guard the control output: a non-finite value trips NONFINITE_OUTPUT; 0 V unless RUN."""

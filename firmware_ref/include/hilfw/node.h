@@ -10,7 +10,8 @@
  *   on (re)arming: controller reset, reference restarted at this cycle, with a ramp-in from the
  *         measured position when it is more than ramp_in_threshold_m away from the start
  *   soft stroke limit -> SOFT_LIMIT; bench heartbeat older than its timeout -> HEARTBEAT_LOST
- *   RUN: u = supervisor output guard (controller step at t_ref = time since arming); else 0 V
+ *   RUN: u = supervisor output guard (controller step at t_ref = time since arming), then the
+ *         tracking check on y - y_ref (ramp-in included; TRACKING_ERROR sends 0 V at once); else 0 V
  *   Enable = 1 only in RUN; deadline accounting (not in lockstep).
  *
  * Bench heartbeats and emergencies are fed in as they arrive (hilfw_node_bench_heartbeat,

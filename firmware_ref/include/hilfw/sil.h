@@ -64,10 +64,10 @@ void hilfw_ctl_run_u(hilfw_controller *c, const double *in, size_t n, double *u)
 /** n controller steps over rows of 4 (t y p1 p2): out[k * HILFW_CTL_N_OUT + i]. */
 void hilfw_ctl_run(hilfw_controller *c, const double *in, size_t n, double *out);
 
-/* Supervisor configuration as 9 doubles: encoder_timeout_s pressure_timeout_s position_min_m
+/* Supervisor configuration as 10 doubles: encoder_timeout_s pressure_timeout_s position_min_m
  * position_max_m pressure_min_pa pressure_max_pa max_consecutive_misses auto_recovery(0/1)
- * auto_rearm_s */
-#define HILFW_SUP_N_CONFIG 9
+ * auto_rearm_s max_tracking_error_m */
+#define HILFW_SUP_N_CONFIG 10
 void hilfw_sup_init_d(hilfw_supervisor *s, const double cfg[HILFW_SUP_N_CONFIG]);
 /* state fault detail active consecutive_misses n_events */
 void hilfw_sup_status(const hilfw_supervisor *s, int64_t out[6]);

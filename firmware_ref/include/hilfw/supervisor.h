@@ -9,6 +9,7 @@
  * Triggers checked every cycle (hilfw_sup_check), first that applies wins: encoder timeout,
  * pressure timeout, implausible position, implausible pressure; then hilfw_sup_deadline counts
  * consecutive late cycles, hilfw_sup_output guards the control output (non-finite -> FAULT),
+ * hilfw_sup_tracking bounds the tracking error after the control step (-> TRACKING_ERROR),
  * hilfw_sup_trip takes external faults (a bench emergency -> BENCH_FAULT). Outside RUN the
  * output is 0 V. Times are integer nanoseconds of the loop's clock.
  *
@@ -42,7 +43,8 @@ typedef enum {
     HILFW_FAULT_VALVE_COMMAND_TIMEOUT = 8,
     HILFW_FAULT_SOFT_LIMIT = 9,
     HILFW_FAULT_OPERATOR_STOP = 10,
-    HILFW_FAULT_HEARTBEAT_LOST = 11
+    HILFW_FAULT_HEARTBEAT_LOST = 11,
+    HILFW_FAULT_TRACKING_ERROR = 12
 } hilfw_fault;
 
 /** Thresholds (hil.rt.states.WatchdogConfig; defaults by hilfw_sup_default_config). */
@@ -52,6 +54,7 @@ typedef struct {
     double position_min_m, position_max_m;
     double pressure_min_pa, pressure_max_pa;
     int32_t max_consecutive_misses;
+    double max_tracking_error_m; /* |y_meas - y_ref| beyond this while RUN: TRACKING_ERROR; <= 0 off */
     bool auto_recovery;         /* recovery = "auto" (else "latched") */
     double auto_rearm_s;
 } hilfw_sup_config;
@@ -90,6 +93,13 @@ bool hilfw_sup_check(hilfw_supervisor *s, int64_t now_ns, int64_t cycle, int64_t
 
 /** Count a late (or on-time) cycle (Supervisor.deadline). */
 void hilfw_sup_deadline(hilfw_supervisor *s, int64_t now_ns, int64_t cycle, bool late);
+
+/**
+ * Tracking check after the control step (Supervisor.tracking): while RUN, |error_m| (measured
+ * minus reference position, m) beyond max_tracking_error_m trips TRACKING_ERROR (detail: |error|
+ * in 0.1 mm). Returns true if still RUN.
+ */
+bool hilfw_sup_tracking(hilfw_supervisor *s, double error_m, int64_t now_ns, int64_t cycle);
 
 /** Guard the output (Supervisor.output): 0 V unless RUN; a non-finite u trips. */
 hilfw_real hilfw_sup_output(hilfw_supervisor *s, hilfw_real u, int64_t now_ns, int64_t cycle);
