@@ -14,20 +14,12 @@ from pathlib import Path
 
 import click
 
+from hil.commands import output_folder
 from hil.errors import UserInputError
 
 
 def _bar(length: int, label: str):
     return click.progressbar(length=length, label=label, file=sys.stderr)
-
-
-def _out_dir(out: str | None, name: str) -> Path:
-    path = Path(out) if out else Path("out") / name
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserInputError(f"--out {path}: cannot create the folder ({exc.strerror})") from None
-    return path
 
 
 def _check_times(dt: float, duration: float, transient: float, period: float) -> None:
@@ -123,7 +115,7 @@ def table1_command(dt: float, duration: float, transient: float, out: str | None
     from hil.differentiators import paper
 
     _check_times(dt, duration, transient, 2.0 / 0.6)
-    folder = _out_dir(out, "table1")
+    folder = output_folder(out, "table1")
     with _bar(len(paper._table1_algorithms(paper.OMEGA_TABLE1)), "table1") as bar:
         result = paper.table1(dt=dt, duration=duration, transient=transient, keep_series=True,
                               progress=bar.update)
@@ -179,7 +171,7 @@ def noise_command(dt: float, duration: float, transient: float, std: float, seed
         raise UserInputError(f"--std must be >= 0, got {std}")
     if not (math.isfinite(growth_duration) and (growth_duration == 0 or growth_duration >= 20)):
         raise UserInputError(f"--growth-duration must be 0 (skip) or >= 20 s, got {growth_duration}")
-    folder = _out_dir(out, "noise")
+    folder = output_folder(out, "noise")
     with _bar(6 + 3 * (growth_duration > 0), "noise") as bar:
         result = paper.noise(dt=dt, duration=duration, transient=transient, std=std, seed=seed,
                              keep_series=True, progress=bar.update)
@@ -241,7 +233,7 @@ def frequency_command(dt: float, settle: float, out: str | None, as_json: bool) 
         raise UserInputError(f"--dt must be in (0, 0.01] s, got {dt}")
     if not (math.isfinite(settle) and 0 <= settle < 5.0):
         raise UserInputError(f"--settle must be in [0, 5) s, got {settle}")
-    folder = _out_dir(out, "frequency")
+    folder = output_folder(out, "frequency")
     with _bar(3, "frequency") as bar:
         result = paper.frequency(dt=dt, settle=settle, keep_series=True, progress=bar.update)
     json_path = _write(folder, "frequency", result)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import click
 
+from hil.commands import output_folder
 from hil.errors import UserInputError
 
 # The paper's reported values (section VI-A/B). None where the paper gives no number.
@@ -54,11 +54,7 @@ def closed_loop(duration, controller_path, bench_path, seed, zero_init, out, no_
     from hil.commands.simulate import load_configs, plot_run, run_with_progress
 
     bench, cfg = load_configs(bench_path, controller_path)
-    out_dir = Path(out) if out else Path("out") / "closed-loop"
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserInputError(f"--out {out_dir}: cannot create the folder ({exc.strerror})") from None
+    out_dir = output_folder(out, "closed-loop")
     runs = [("test1", "2od", {}), ("test1", "n2od", {}), ("test2", "2od", {}),
             ("test2", "n2od", {})]
     if zero_init:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import click
 
+from hil.commands import output_folder
 from hil.errors import UserInputError
 
 CRITERIA_UNITS = {
@@ -112,15 +113,6 @@ def format_criteria(crit: dict) -> str:
     return "\n".join(lines)
 
 
-def _out_dir(out: str | None) -> Path:
-    path = Path(out) if out else Path("out") / "simulate"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserInputError(f"--out {path}: cannot create the folder ({exc.strerror})") from None
-    return path
-
-
 @click.command("simulate")
 @click.option("--test", "test", type=click.Choice(["1", "2", "custom"]), default=None,
               help="paper test 1 (+-30 mm, 0.5 Hz) or 2 (+-50 mm, 1 Hz), or the config's custom "
@@ -165,7 +157,7 @@ def command(test, diff, duration, controller_path, bench_path, seed, lambda_init
         if name != "n2od":
             raise UserInputError(f"--lambda-init applies to n2od only, not to {name!r}")
         overrides["lambda_init"] = tuple(lambda_init)
-    out_dir = _out_dir(out)
+    out_dir = output_folder(out, "simulate")
     result = run_with_progress(bench, cfg, scen.name, name, duration, seed,
                                f"{scen.name} {name} {duration:g} s", **overrides)
     crit = result.criteria(scen.criteria_start)
