@@ -63,6 +63,17 @@ def phase_shift(t: np.ndarray, estimate: np.ndarray, truth: np.ndarray, omega: f
     return float(np.degrees(np.max(np.abs(shifts)))), float(-np.mean(shifts) / omega)
 
 
+def _table1_signal(dt: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times t (s, step ``dt``, ``duration`` long) and h(t) = cos(0.6 pi t) at them."""
+    t = np.arange(int(round(duration / dt))) * dt
+    return t, np.cos(OMEGA_TABLE1 * t)
+
+
+def _with_noise(clean: np.ndarray, std: float, seed: int) -> np.ndarray:
+    """``clean`` plus white Gaussian noise of ``std`` from numpy's default generator ``seed``."""
+    return clean + np.random.default_rng(seed).normal(0.0, std, clean.size)
+
+
 def _table1_algorithms(omega: float) -> list[tuple[str, str, dict]]:
     c2, c3 = omega ** 2, omega ** 3
     return [
@@ -93,8 +104,7 @@ def table1(dt: float = 1e-4, duration: float = 10.0, transient: float = 2.0,
         values (or None for our extra rows), ours, the algorithm name and its settings.
     """
     omega = OMEGA_TABLE1
-    t = np.arange(int(round(duration / dt))) * dt
-    signal = np.cos(omega * t)
+    t, signal = _table1_signal(dt, duration)
     rows, series = {}, {}
     for label, name, gains in _table1_algorithms(omega):
         diff = make(name, dt, **gains)
@@ -154,9 +164,8 @@ def noise(dt: float = 1e-4, duration: float = 15.0, transient: float = 5.0, std:
         progress: optional callable ``progress(n)``.
     """
     omega = OMEGA_TABLE1
-    t = np.arange(int(round(duration / dt))) * dt
-    clean = np.cos(omega * t)
-    noisy = clean + np.random.default_rng(seed).normal(0.0, std, t.size)
+    t, clean = _table1_signal(dt, duration)
+    noisy = _with_noise(clean, std, seed)
     algorithms = [
         ("ST", "st-cascade", {"lambdas": (10.0, 8.0)}),
         ("N1OD", "n1od-cascade", {"k0": 8.0}),
@@ -218,10 +227,8 @@ def gain_growth(dt: float = 1e-4, duration: float = 60.0, window: float = 10.0,
         seed: seed of numpy's default generator.
         progress: optional callable ``progress(n)``.
     """
-    omega = OMEGA_TABLE1
-    t = np.arange(int(round(duration / dt))) * dt
-    clean = np.cos(omega * t)
-    noisy = clean + np.random.default_rng(seed).normal(0.0, std, t.size)
+    t, clean = _table1_signal(dt, duration)
+    noisy = _with_noise(clean, std, seed)
     starts = np.arange(0.0, duration - window + 1e-9, window)
     runs = {}
     for label, name, gains in (
