@@ -582,5 +582,6 @@ class BenchNode:
             "last_enable": self.enable,
             "watchdog_tripped_at_end": self.watchdog_tripped,
             "pressure_clamps": getattr(self.plant, "pressure_clamps", 0),
+            "record": self.records.describe() if self.records is not None else None,
             "error": self.error,
         }

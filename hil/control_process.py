@@ -639,5 +639,7 @@ class ControlNode:
             "lockstep_stalls": self.stalls,
             "arming": self.arm_notes,
             "skipped_ticks": self.clock.missed,
+            "records": [r.describe() for r in (self.records, getattr(self.jitter, "_records", None))
+                        if r is not None],
             "error": self.error,
         }

@@ -40,6 +40,20 @@ def test_tracking_trigger_trips_beyond_the_bound_only_while_run():
     assert sup.output(1.0, 2_000_000, 2) == 0.0
 
 
+def test_firmware_supervisor_tracking_matches_python():
+    from hil.firmware import FirmwareSupervisor
+
+    cfg = WatchdogConfig(max_tracking_error_m=5e-3)
+    for err in (0.0, 4.999e-3, 5e-3, -5e-3, 5.0001e-3, -6.25e-3, 0.2, -7.0, float("nan")):
+        py, fw = Supervisor(cfg), FirmwareSupervisor(cfg)
+        py.arm(0, 0)
+        fw.arm(0, 0)
+        assert fw.tracking(err, 1_000_000, 1) == py.tracking(err, 1_000_000, 1), err
+        st = fw.status()
+        assert (st["state"], st["fault"], st["detail"]) == (int(py.state), int(py.fault),
+                                                            py.detail), err
+
+
 def test_tracking_trigger_is_off_when_zero_or_absent(tmp_path):
     sup = Supervisor(WatchdogConfig())
     sup.arm(0, 0)

@@ -88,5 +88,8 @@ def command(interface, channel, clock, duration, scenario, fault, bench_config, 
                    f"commands {result['valve_command_frames']['accepted']} accepted, "
                    f"{sum(v for k, v in result['valve_command_frames'].items() if k not in ('accepted', 'lost', 'skips', 'resyncs'))} rejected, "
                    f"{len(result['watchdog_events'])} watchdog events")
+        rec = result.get("record")
+        if rec and not rec["mapped"]:
+            click.echo(f"bench record: {rec['note']} (a crash loses the unwritten records)")
     if result.get("error"):
         raise click.ClickException(result["error"])
