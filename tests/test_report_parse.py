@@ -309,3 +309,23 @@ def test_a_header_of_junk_does_not_defeat_the_vectorised_path(tmp_path, monkeypa
     assert log.position[0] == 41
     # the per-line parser saw the junk, the template probes and a few sniffed lines, not 2000
     assert len(calls) < 200
+
+
+@pytest.mark.parametrize("many", [False, True], ids=["per-line parser", "vectorised path"])
+def test_standard_id_above_7ff_is_rejected_not_masked(tmp_path, many):
+    # "8FF" is not an 11-bit identifier: masking it to 0x0FF would invent a plausible frame.
+    n = 3000 if many else 20
+    lines = _good_lines(n)
+    lines[5] = f"({T0 + 0.005:.6f}) vcan0 8FF#0500000000000000"
+    ta = [" (1712345678.000100)  vcan0  030   [1]  00",
+          " (1712345678.000200)  vcan0  9A0   [1]  00",
+          " (1712345678.000300)  vcan0  7FF   [1]  00"]
+    log_path, ta_path = tmp_path / "ids.log", tmp_path / "ids.txt"
+    log_path.write_text("\n".join(lines) + "\n")
+    ta_path.write_text("\n".join(ta * (1000 if many else 1)) + "\n")
+    log = read_log(log_path)
+    assert ("not_a_frame", 6) in {(i.kind, i.where) for i in log.issues}
+    assert len(log) == n - 1 and 0x0FF not in log.can_id.tolist()
+    text = read_log(ta_path)
+    assert text.issue_counts["not_a_frame"] == (1000 if many else 1)
+    assert sorted(set(text.can_id.tolist())) == [0x030, 0x7FF]

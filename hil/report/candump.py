@@ -240,11 +240,21 @@ def _by_length(starts: np.ndarray, ends: np.ndarray, minimum: int):
         yield candidates[lengths == value], int(value)
 
 
+def _id_in_range(value: np.ndarray, width: int) -> np.ndarray | bool:
+    """A 3-digit (11-bit) ID above 0x7FF is not a frame: the line is rejected, never masked."""
+    return value <= 0x7FF if width == 3 else True
+
+
+def _check_standard_id(raw: int, id_text: str) -> None:
+    if raw > 0x7FF:
+        raise ValueError(f"11-bit ID '{id_text}' is above 7FF")
+
+
 def _id_flags(value: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Identifier and flags from a candump hex ID field (3 digits: 11-bit; 8 digits: 29-bit)."""
     flags = np.zeros(len(value), dtype=np.uint8)
     if width == 3:
-        return (value & 0x7FF).astype(np.uint32), flags
+        return value.astype(np.uint32), flags
     flags |= FLAG_EXTENDED
     flags = np.where(value & CAN_ERR_FLAG, flags | FLAG_ERROR, flags).astype(np.uint8)
     return (value & 0x1FFFFFFF).astype(np.uint32), flags
@@ -294,7 +304,7 @@ def _parse_log_line(text: str) -> _Frame:
             flags |= FLAG_ERROR
         raw &= 0x1FFFFFFF
     else:
-        raw &= 0x7FF
+        _check_standard_id(raw, id_text)
     if data_text.startswith("#"):  # CAN FD: ID##<flags nibble><data>
         if len(data_text) < 2:
             raise ValueError("CAN FD frame without its flags nibble")
@@ -355,7 +365,7 @@ def _apply_log_template(buf, starts, ends, t):
         ok &= _equal_columns(rows, t["chan_start"], chan)
         timestamp, ok_t = _timestamps(rows, 1, t["dot"], t["close"], t["origin"])
         id_value, ok_id = _hex_value(rows[:, t["chan_end"] + 1:t["hash"]])
-        ok &= ok_t & ok_id
+        ok &= ok_t & ok_id & _id_in_range(id_value, t["id_width"])
         # what follows '#' is the data, then maybe a " R"/" T" (python-can's rx/tx) suffix
         suffix = np.zeros(len(idx), dtype=bool)
         if length - data_at >= 2:
@@ -409,6 +419,8 @@ def _parse_text_line(text: str) -> _Frame:
         if raw & CAN_ERR_FLAG:
             flags |= FLAG_ERROR
         raw &= 0x1FFFFFFF
+    else:
+        _check_standard_id(raw, id_text)
     if not (len_text[:1] in "[{" and len_text[-1:] in "]}"):
         raise ValueError(f"length field '{len_text}' not in brackets")
     length = int(len_text[1:-1], 16 if len_text[0] == "{" else 10)
@@ -471,7 +483,7 @@ def _apply_text_template(buf, starts, ends, t):
         ok &= _equal_columns(rows, t["chan_start"], chan)
         timestamp, ok_t = _timestamps(rows, t["open"] + 1, t["dot"], t["close"], t["origin"])
         id_value, ok_id = _hex_value(rows[:, t["id_start"]:id_end])
-        ok &= ok_t & ok_id
+        ok &= ok_t & ok_id & _id_in_range(id_value, t["id_width"])
         dlc_all = _DIGIT[rows[:, t["bracket"] + 1]]
         for dlc in range(9):
             sel = np.flatnonzero(ok & (dlc_all == dlc))
