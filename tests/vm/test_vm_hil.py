@@ -125,17 +125,19 @@ def test_constant_counter_forgery_is_never_applied(hil_vm):
 def test_canplayer_replay_drives_a_lone_controller_then_it_goes_safe(hil_vm):
     """canplayer plays the bench's frames of the lockstep run (1 ms per step) to `hil control`.
 
-    Every replayed frame reaches the controller's E2E check and is counted; the controller ends
-    in FAULT or STOPPED with 0 V. (Under emulation the realtime controller misses deadlines, so
-    it goes to FAULT DEADLINE_MISSES rather than tracking the replayed positions.)
+    Every replayed frame reaches the controller's E2E check and is counted (all 500 accepted:
+    a clean recorded sequence); the controller ends in FAULT or STOPPED, never RUN, with 0 V.
+    (Under emulation the realtime controller does not track them: its phase lock wants a frame
+    younger than 0.2 ms when Python reads it, which never happens under TCG, so it waits its
+    10 s, by when the replay is over; or it misses deadlines and goes to FAULT.)
     """
     s = _step(hil_vm, "replay")
+    assert s["controller_socket_bound"]
     assert s["canplayer_rc"] == 0, s["canplayer_err"]
     assert s["replayed_encoder_frames"] == 500
     enc = s["encoder_frames"]
     classified = sum(v for k, v in enc.items() if k not in ("lost", "skips", "resyncs"))
     assert classified == s["replayed_encoder_frames"]  # every replayed frame counted
     assert enc["accepted"] > 400
-    faults = [f for to, f in s["events"] if to == "FAULT"]
-    assert faults, s["events"]  # the replay ended (or lagged): the controller went safe
+    assert s["events"] and s["events"][-1][0] in ("FAULT", "STOPPED"), s["events"]
     assert s["last_command"] == [0.0, 0]

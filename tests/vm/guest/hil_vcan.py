@@ -107,6 +107,27 @@ def wait_for_frame(frame_id: int, timeout: float) -> bool:
         return bus.recv(timeout) is not None
 
 
+def can_receivers() -> int:
+    """Receiver entries registered in the kernel for vcan0 (/proc/net/can/rcvlist_*)."""
+    count = 0
+    for path in Path("/proc/net/can").glob("rcvlist_*"):
+        try:
+            text = path.read_text()
+        except OSError:
+            continue
+        count += sum(1 for line in text.splitlines() if line.strip().startswith("vcan0"))
+    return count
+
+
+def wait_new_receiver(before: int, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if can_receivers() > before:
+            return True
+        time.sleep(0.1)
+    return False
+
+
 def report_ids(report: dict) -> dict:
     out = {}
     for bus in report["buses"]:
@@ -344,16 +365,20 @@ def _replay():
     replay = WORK / "replay.log"
     replay.write_text("\n".join(retimed) + "\n")
     summary = WORK / "replay_control.json"
+    receivers_before = can_receivers()
     ctl = subprocess.Popen([PY, "-m", "cli", "control", "--interface", "socketcan",
                             "--channel", "vcan0", "--clock", "realtime", "--duration", "30",
                             "--summary", str(summary), "--json"], cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(25.0)  # the controller's start-up under emulation
+    # Replay once the controller's CAN socket is bound (a new receiver on vcan0 in the
+    # kernel's list): its start-up under emulation takes anything from 10 to 60 s.
+    bound = wait_new_receiver(receivers_before, 180.0)
+    time.sleep(1.0)
     player = subprocess.run(["canplayer", "-I", str(replay)], capture_output=True, text=True,
                             timeout=120)
     time.sleep(3.0)
     rc = stop(ctl, signal.SIGTERM, timeout=120)
-    out = {"replayed_frames": len(retimed),
+    out = {"controller_socket_bound": bound, "replayed_frames": len(retimed),
            "replayed_encoder_frames": sum(1 for ln in retimed if " 030#" in ln),
            "canplayer_rc": player.returncode, "canplayer_err": player.stderr[-500:],
            "control_rc": rc}
