@@ -50,13 +50,7 @@ def cli() -> None:
 
 
 for _name in COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(f"hil.commands.{_name}")
-    except ModuleNotFoundError as _exc:
-        if _exc.name != f"hil.commands.{_name}":
-            raise
-        continue  # that subcommand's module is not written yet
-    cli.add_command(_module.command)
+    cli.add_command(importlib.import_module(f"hil.commands.{_name}").command)
 
 
 def main() -> None:

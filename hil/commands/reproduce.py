@@ -3,7 +3,7 @@
 Each subcommand writes ``<name>.json`` (the numbers and the settings) and ``<name>.png``
 (estimates and errors against time) into ``--out`` (default ``out/<name>``); ``--json`` prints the
 numbers instead of the table. The closed-loop tests (section VI) are ``reproduce closed-loop``,
-from :mod:`hil.commands.reproduce_closed_loop` when that module is installed.
+from :mod:`hil.commands.reproduce_closed_loop`.
 """
 from __future__ import annotations
 
@@ -300,10 +300,6 @@ def _plot_frequency(path: Path, result: dict, dt: float) -> None:
     plt.close(fig)
 
 
-try:
-    from hil.commands.reproduce_closed_loop import closed_loop as _closed_loop
-except ModuleNotFoundError as _exc:
-    if _exc.name != "hil.commands.reproduce_closed_loop":
-        raise
-else:
-    command.add_command(_closed_loop)
+from hil.commands.reproduce_closed_loop import closed_loop as _closed_loop  # noqa: E402
+
+command.add_command(_closed_loop)
