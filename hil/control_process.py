@@ -450,11 +450,21 @@ class ControlNode:
             self.records = MappedRecords(opts.signals_path, CONTROL_RECORD, cap)
         try:
             self._loop()
-        finally:
+        except BaseException as exc:
+            # The summary is still written (with the reason) before the exception goes on.
+            self.error = (self.error + "; " if self.error else "") + \
+                f"control loop raised {type(exc).__name__}: {exc}"
             self._finish()
+            self._write_summary()
+            raise
+        self._finish()
+        return self._write_summary()
+
+    def _write_summary(self) -> dict:
         summary = self.summary()
-        if opts.summary_path is not None:
-            Path(opts.summary_path).write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        if self.options.summary_path is not None:
+            Path(self.options.summary_path).write_text(
+                json.dumps(summary, indent=2, default=str) + "\n")
         return summary
 
     def _loop(self) -> None:

@@ -140,6 +140,8 @@ def test_exception_in_the_controller_leaves_complete_logs(tmp_path, monkeypatch)
     run_dir = result.run_dir
     check_logs_complete(run_dir, with_summaries=False)
     assert calls["n"] == 400
-    # The node's JSON summary is not written when its loop raised (the logs above are).
-    assert not (run_dir / "control.json").exists() or \
-        json.loads((run_dir / "control.json").read_text())["state"] == "STOPPED"
+    # The node's JSON summary is written too, with the reason, before the exception goes on.
+    summary = json.loads((run_dir / "control.json").read_text())
+    assert summary["state"] == "STOPPED"
+    assert "_Boom: injected failure in the control step" in summary["error"]
+    assert summary["last_command_v"] == 0.0 and summary["last_enable"] == 0
