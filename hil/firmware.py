@@ -170,9 +170,9 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hilfw_frame_pack_values": (i32, [u32, _c_double_p, u8, _c_uint8_p]),
         "hilfw_frame_unpack_values": (i32, [u32, _c_uint8_p, _c_double_p]),
         "hilfw_guard_sizeof": (ctypes.c_size_t, []),
-        "hilfw_guard_init": (ctypes.c_bool, [ctypes.c_void_p, u32, u8, u8, ctypes.c_bool]),
+        "hilfw_guard_init": (ctypes.c_bool, [ctypes.c_void_p, u32, u8, u8, u32, ctypes.c_bool]),
         "hilfw_guard_reset": (None, [ctypes.c_void_p]),
-        "hilfw_guard_check": (i32, [ctypes.c_void_p, _c_uint8_p, u8, u32]),
+        "hilfw_guard_check": (i32, [ctypes.c_void_p, _c_uint8_p, u8, u32, ctypes.c_uint64]),
         "hilfw_guard_counts": (None, [ctypes.c_void_p, ctypes.POINTER(u32)]),
     }
     for name, (restype, argtypes) in sigs.items():
@@ -233,28 +233,34 @@ class FirmwareGuard:
     """The firmware's E2E receive check (``hilfw_guard``) of one identifier.
 
     Same rules and reason codes as :class:`hil.frames.FrameGuard` (without the optional age
-    check). ``check(data, flags=0) -> reason``; ``counts()`` as a list by reason code plus
-    ``lost``, ``skips``, ``resyncs``.
+    check). ``check(data, flags=0, rx_time_us=0) -> reason``; ``counts()`` as a list by reason
+    code plus ``lost``, ``skips``, ``resyncs``. ``resync_silence_us`` (default 2500, 2.5 periods
+    of a 1 ms frame) is FrameGuard's ``resync_silence_s`` in integer microseconds; give each
+    frame ``rx_time_us = hil.frames.to_microseconds(msg.timestamp)`` for the same verdicts.
     """
 
     N_COUNTS = 12  # 9 reasons + lost + skips + resyncs
 
     def __init__(self, can_id: int, max_delta: int = 15, resync_after: int = 3,
-                 check_sequence: bool = True, precision: str = "double"):
+                 check_sequence: bool = True, precision: str = "double",
+                 resync_silence_us: int = 2500):
         self.lib = load(precision)
         self._state = ctypes.create_string_buffer(self.lib.hilfw_guard_sizeof())
+        if not 0 <= resync_silence_us < 2 ** 32:
+            raise ValueError(f"resync_silence_us must be in 0..2**32-1, got {resync_silence_us}")
         if not self.lib.hilfw_guard_init(self._state, can_id, max_delta, resync_after,
-                                         check_sequence):
+                                         resync_silence_us, check_sequence):
             raise ValueError(f"bad guard settings: max_delta {max_delta}, "
                              f"resync_after {resync_after}")
         self._buf = (ctypes.c_uint8 * 64)()
         self._counts = (ctypes.c_uint32 * self.N_COUNTS)()
 
-    def check(self, data: bytes, flags: int = 0) -> int:
-        """Classify one frame's data (any length up to 64 bytes); returns the reason code."""
+    def check(self, data: bytes, flags: int = 0, rx_time_us: int = 0) -> int:
+        """Classify one frame's data (any length up to 64 bytes) received at ``rx_time_us``
+        (microseconds); returns the reason code."""
         n = len(data)
         ctypes.memmove(self._buf, bytes(data), n)
-        return self.lib.hilfw_guard_check(self._state, self._buf, n, flags)
+        return self.lib.hilfw_guard_check(self._state, self._buf, n, flags, rx_time_us)
 
     def reset(self) -> None:
         """Forget the sequence state (counters are kept)."""

@@ -60,7 +60,7 @@ from hil.paths import DBC_FILE
 __all__ = [
     "SignalSpec", "MessageCodec", "FrameCodecs", "load_codecs", "ReasonCounts", "FrameGuard",
     "Dispatcher", "REASONS", "ACCEPTED", "WRONG_LENGTH", "BAD_CRC", "REPEATED", "STALE", "LATE", "REMOTE",
-    "FD_FRAME", "EXTENDED_ID", "FRAME_LENGTH",
+    "FD_FRAME", "EXTENDED_ID", "FRAME_LENGTH", "RESYNC_SILENCE_PERIODS", "to_microseconds",
 ]
 
 FRAME_LENGTH = 8
@@ -473,6 +473,16 @@ EXTENDED_ID = 8    # right number but a 29-bit identifier: a different frame
 REASONS = ("accepted", "wrong_length", "bad_crc", "repeated", "stale", "late", "remote", "fd",
            "extended_id")
 
+#: Default ``resync_silence_s`` of a periodic frame, in DBC cycle times: more than two periods
+#: (so one lost or jittered live frame is not mistaken for silence), well under the receivers'
+#: 3-period timeout (so a restarted sender is followed before the watchdog trips).
+RESYNC_SILENCE_PERIODS = 2.5
+
+
+def to_microseconds(timestamp_s: float) -> int:
+    """A receive timestamp (s) as the integer microseconds the guards compare (floor)."""
+    return math.floor(timestamp_s * 1e6)
+
 
 class ReasonCounts:
     """Frames counted by reason code (``_counts[code]``, a list as long as :data:`REASONS`).
@@ -516,7 +526,10 @@ class FrameGuard(ReasonCounts):
          keeps its last accepted counter (so a single stray frame does not disturb the stream)
          and also follows the new sequence: after ``resync_after`` consecutive frames that each
          are +1 from the previous stale one, the last of them is accepted and the guard is
-         resynchronised on the new sequence (``resyncs`` grows by one).
+         resynchronised on the new sequence (``resyncs`` grows by one), but only once the old
+         sequence has gone silent: no frame accepted for at least ``resync_silence_s`` before
+         the candidate frame (by ``msg.timestamp``). A replayed burst interleaved with the live
+         stream therefore stays stale however long it is; a restarted sender is followed.
 
     Rejected frames never change the accepted state. Counters are plain ints in a preallocated
     list; :meth:`counts` returns them as a dict.
@@ -525,22 +538,34 @@ class FrameGuard(ReasonCounts):
         codec: the message this guard expects (its ``frame_id`` is the ID).
         max_delta: largest accepted counter increment (default 15: up to 14 lost frames).
         resync_after: consecutive in-sequence frames needed to resynchronise (default 3).
+        resync_silence_s: time (s) without an accepted frame, measured on the frames' receive
+            timestamps, before a resync is allowed; None (default) is
+            ``RESYNC_SILENCE_PERIODS`` (2.5) DBC cycle times (2.5 ms for a 1 ms frame), 0 turns
+            the condition off (counter only, replayable by a burst of ``resync_after`` frames).
         check_sequence: False for event frames (emergencies): CRC and length only, repeats
             accepted, since an emergency must never be dropped for its counter.
         max_age_s: reject frames older than this (s), judged against ``now`` given to
             :meth:`check`; None (default) disables the check.
     """
 
-    __slots__ = ("codec", "frame_id", "max_delta", "resync_after", "check_sequence", "max_age_s",
-                 "_counts", "lost", "skips", "resyncs", "data", "timestamp", "counter",
+    __slots__ = ("codec", "frame_id", "max_delta", "resync_after", "resync_silence_s",
+                 "check_sequence", "max_age_s", "_silence_us", "_counts", "lost", "skips", "resyncs", "data", "timestamp", "counter",
                  "_synced", "_last", "_candidate", "_run", "_crc_seed")
 
     def __init__(self, codec: MessageCodec, max_delta: int = 15, resync_after: int = 3,
-                 check_sequence: bool | None = None, max_age_s: float | None = None):
+                 check_sequence: bool | None = None, max_age_s: float | None = None,
+                 resync_silence_s: float | None = None):
         if not 1 <= max_delta <= 254:
             raise ValueError(f"max_delta must be in 1..254, got {max_delta}")
         if resync_after < 1:
             raise ValueError(f"resync_after must be >= 1, got {resync_after}")
+        if resync_silence_s is None:
+            resync_silence_s = RESYNC_SILENCE_PERIODS * (codec.cycle_time_s or 0.0)
+        if not 0.0 <= resync_silence_s <= 3600.0:   # also refuses NaN
+            raise ValueError(f"resync_silence_s must be in 0..3600 s, got {resync_silence_s}")
+        self.resync_silence_s = resync_silence_s
+        # Compared in integer microseconds, exactly as the C guard does (firmware_ref e2e.c).
+        self._silence_us = round(resync_silence_s * 1e6)
         self.codec = codec
         self.frame_id = codec.frame_id
         self.max_delta = max_delta
@@ -609,7 +634,7 @@ class FrameGuard(ReasonCounts):
                 else:
                     self._run = 1
                 self._candidate = counter
-                if self._run < self.resync_after:
+                if self._run < self.resync_after or not self._silent_since_last(msg.timestamp):
                     counts[STALE] += 1
                     return STALE
                 self.resyncs += 1
@@ -625,6 +650,18 @@ class FrameGuard(ReasonCounts):
         self.counter = counter
         counts[ACCEPTED] += 1
         return ACCEPTED
+
+    def _silent_since_last(self, timestamp: float | None) -> bool:
+        """True if no frame was accepted for ``resync_silence_s`` before ``timestamp`` (s).
+
+        Only reached for a completed candidate run (rare), so the conversion to integer
+        microseconds costs the ordinary path nothing. A frame without a timestamp never resyncs.
+        """
+        if self._silence_us == 0:
+            return True
+        if timestamp is None or self.timestamp is None:
+            return False
+        return to_microseconds(timestamp) - to_microseconds(self.timestamp) >= self._silence_us
 
     def counts(self) -> dict[str, int]:
         """Counters by reason, plus ``lost``, ``skips`` and ``resyncs`` (for summaries)."""

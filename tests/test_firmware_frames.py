@@ -12,7 +12,7 @@ import pytest
 
 from hil import e2e
 from hil.firmware import FRAME_EXTENDED, FRAME_FD, FRAME_REMOTE, FirmwareFrames, FirmwareGuard
-from hil.frames import REASONS, FrameGuard, load_codecs
+from hil.frames import REASONS, FrameGuard, load_codecs, to_microseconds
 from hil.paths import DBC_FILE, FIRMWARE
 
 DB = cantools.database.load_file(str(DBC_FILE), strict=True)
@@ -229,12 +229,27 @@ def test_layout_equals_cantools_generated_c(tmp_path):
 
 
 def _random_stream(rng, can_id, n):
-    """Frames of one ID with every kind of fault: gaps, repeats, replays, restarts, corruption."""
+    """Frames of one ID with every kind of fault: gaps, repeats, replays, restarts, corruption,
+    replayed bursts of 3..10 old frames back to back amid the live stream, and silences of the
+    sender (1..10 ms) before a restart. Yields ``(kind, data, receive time in us)``, 1 ms apart
+    (a burst 20 us apart)."""
     counter = int(rng.integers(0, 256))
+    t_us = 1_700_000_000_000_000    # an epoch time in us, as socketcan timestamps are
     for _ in range(n):
         kind = rng.choice(["ok"] * 12 + ["gap", "repeat", "replay", "restart", "flip", "short",
-                                          "remote", "fd", "extended"])
-        if kind == "gap":
+                                          "remote", "fd", "extended", "burst", "silence"])
+        t_us += 1000
+        if kind == "burst":
+            old = int(rng.integers(20, 200))
+            for k in range(int(rng.integers(3, 11))):
+                data = bytearray(rng.integers(0, 256, 8, dtype=np.uint8).tobytes())
+                e2e.seal(can_id, data, (counter - old + k) & 0xFF)
+                yield kind, bytes(data), t_us + 20 * k
+            continue
+        if kind == "silence":   # the sender stops, then restarts on a new sequence
+            t_us += int(rng.integers(0, 10_000))
+            counter = int(rng.integers(0, 256))
+        elif kind == "gap":
             counter = (counter + int(rng.integers(2, 30))) & 0xFF
         elif kind == "repeat":
             pass
@@ -249,7 +264,7 @@ def _random_stream(rng, can_id, n):
             data[int(rng.integers(0, 8))] ^= 1 << int(rng.integers(0, 8))
         if kind == "short":
             data = data[:int(rng.integers(0, 8))]
-        yield kind, bytes(data)
+        yield kind, bytes(data), t_us
 
 
 @pytest.mark.parametrize("check_sequence", [True, False])
@@ -258,23 +273,37 @@ def test_guard_agrees_with_hil_frames_frame_for_frame(check_sequence):
     codecs = load_codecs()
     codec = codecs.encoder_position
     py = FrameGuard(codec, max_delta=15, resync_after=3, check_sequence=check_sequence)
-    c = FirmwareGuard(codec.frame_id, 15, 3, check_sequence)
+    assert py.resync_silence_s == 2.5e-3        # from the DBC's 1 ms cycle time
+    c = FirmwareGuard(codec.frame_id, 15, 3, check_sequence, resync_silence_us=2500)
     flags = {"remote": FRAME_REMOTE, "fd": FRAME_FD, "extended": FRAME_EXTENDED}
     seen = set()
-    for i, (kind, data) in enumerate(_random_stream(rng, codec.frame_id, 20000)):
-        msg = can.Message(arbitration_id=codec.frame_id, data=data, dlc=len(data),
-                          is_remote_frame=kind == "remote", is_fd=kind == "fd",
+    bursts = burst_resyncs = 0
+    for i, (kind, data, t_us) in enumerate(_random_stream(rng, codec.frame_id, 20000)):
+        msg = can.Message(timestamp=t_us * 1e-6, arbitration_id=codec.frame_id, data=data,
+                          dlc=len(data), is_remote_frame=kind == "remote", is_fd=kind == "fd",
                           is_extended_id=kind == "extended", check=False)
         if kind == "remote":
             msg.dlc = 8
+        before, last_us = py.resyncs, py.timestamp and to_microseconds(py.timestamp)
         expected = py.check(msg)
-        got = c.check(data, flags.get(kind, 0))
+        got = c.check(data, flags.get(kind, 0), to_microseconds(msg.timestamp))
         assert got == expected, (i, kind, data.hex(), REASONS[expected], REASONS[got])
         seen.add(expected)
+        if py.resyncs > before:    # only ever after 2.5 ms without an accepted frame
+            assert to_microseconds(msg.timestamp) - last_us >= 2500, (i, kind)
+        if kind == "burst":
+            bursts += 1
+            burst_resyncs += py.resyncs > before
     counts = c.counts()
     py_counts = py.counts()
     assert counts[:9] == [py_counts[r] for r in REASONS]
     assert counts[9:] == [py_counts["lost"], py_counts["skips"], py_counts["resyncs"]]
-    # the stream exercised every reason the firmware produces
+    # the stream exercised every reason the firmware produces, resyncs and replayed bursts
     wanted = {0, 1, 2, 6, 7, 8} | ({3, 4} if check_sequence else set())
     assert wanted <= seen
+    assert bursts > 3000
+    if check_sequence:
+        # Resyncs happen (restarts are followed) and some are on a burst: those where nothing had
+        # been accepted for 2.5 ms before it (a restart being waited for, corrupted frames in a
+        # row), which the loop above checked for every resync.
+        assert py_counts["resyncs"] > 500 and 0 < burst_resyncs < py_counts["resyncs"]

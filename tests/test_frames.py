@@ -226,6 +226,11 @@ def run(guard, frames):
     return [guard.check(m) for m in frames]
 
 
+def timed(counters, t0=0.0, period_s=1e-3):
+    """Encoder frames with these counters, received ``period_s`` apart from ``t0`` (s)."""
+    return [frame(c, timestamp=t0 + i * period_s) for i, c in enumerate(counters)]
+
+
 def test_guard_accepts_a_clean_sequence_across_the_wrap():
     guard = FrameGuard(ENC)
     codes = run(guard, [frame(c % 256) for c in range(250, 270)])
@@ -261,28 +266,117 @@ def test_guard_counts_each_reject_reason_exactly():
 
 def test_guard_window_edge_and_resync_after_restart():
     guard = FrameGuard(ENC, max_delta=15, resync_after=3)
-    assert run(guard, [frame(10), frame(25)]) == [ACCEPTED, ACCEPTED]   # +15: in the window
+    assert run(guard, timed([10, 25])) == [ACCEPTED, ACCEPTED]   # +15: in the window
     assert guard.lost == 14
-    # The sender restarts at 0 (a jump of -25): stale until 3 consecutive frames, then resync.
-    codes = run(guard, [frame(0), frame(1), frame(2), frame(3)])
+    # The sender restarts at 0 (a jump of -25) and the old sequence stops: stale until 3
+    # consecutive frames (the 3rd comes 3 ms >= 2.5 ms after the last accepted one), then resync.
+    codes = run(guard, timed([0, 1, 2, 3], t0=2e-3))
     assert codes == [STALE, STALE, ACCEPTED, ACCEPTED]
     assert guard.resyncs == 1 and guard.counts()["stale"] == 2 and guard.counter == 3
 
 
 def test_a_single_replayed_frame_does_not_disturb_the_stream():
     guard = FrameGuard(ENC, resync_after=2)
-    codes = run(guard, [frame(100), frame(101), frame(40), frame(102), frame(41), frame(103)])
+    codes = run(guard, timed([100, 101, 40, 102, 41, 103]))
     assert codes == [ACCEPTED, ACCEPTED, STALE, ACCEPTED, STALE, ACCEPTED]
     assert guard.resyncs == 0 and guard.counts()["stale"] == 2
 
 
-def test_replay_of_a_recorded_sequence_is_rejected_until_resync():
+def test_replay_while_the_live_sender_is_silent_is_followed_like_a_restart():
+    """What the rule does not guarantee: once the live sequence has stopped, a replayed
+    recording cannot be told from a restarted sender (freshness is the watchdog's job)."""
     guard = FrameGuard(ENC, resync_after=3)
-    recorded = [frame(c) for c in range(0, 40)]
+    recorded = timed(range(0, 40))
     assert run(guard, recorded) == [ACCEPTED] * 40
-    # Replaying the recording from the start: counters 0, 1, 2 ... are far behind 39.
-    codes = run(guard, recorded[:5])
+    # Replaying the recording from the start, 1 ms after the last live frame, which never
+    # comes again: counters 0, 1, 2 ... are far behind 39.
+    codes = run(guard, timed(range(5), t0=40e-3))
     assert codes == [STALE, STALE, ACCEPTED, ACCEPTED, ACCEPTED]   # 0,1 rejected; resync on 2
+
+
+def interleave(live, burst):
+    """``live`` and ``burst`` frames in receive (timestamp) order, and which are replayed."""
+    frames = sorted(live + burst, key=lambda m: m.timestamp)
+    return frames, [m in burst for m in frames]
+
+
+@pytest.mark.parametrize("burst_len", [3, 5, 10])
+@pytest.mark.parametrize("spacing_s", [20e-6, 0.3e-3])
+def test_a_replayed_burst_interleaved_with_the_live_stream_is_all_stale(burst_len, spacing_s):
+    """An old log's consecutive frames replayed back to back (20 us apart: all between two
+    live frames) or spread over several live periods (0.3 ms apart): never accepted, the live
+    stream never disturbed, however long the burst."""
+    guard = FrameGuard(ENC, resync_after=3)
+    live = timed(range(200, 260), t0=10.0)
+    start = live[20].timestamp
+    burst = [frame(c, position=-0.05, timestamp=start + (k + 1) * spacing_s)
+             for k, c in enumerate(range(60, 60 + burst_len))]
+    frames, replayed = interleave(live, burst)
+    codes = run(guard, frames)
+    assert [c for c, r in zip(codes, replayed) if r] == [STALE] * burst_len
+    assert [c for c, r in zip(codes, replayed) if not r] == [ACCEPTED] * 60
+    assert guard.resyncs == 0 and guard.counter == 259 % 256 and guard.lost == 0
+    assert ENC.unpack(guard.data)[0] == pytest.approx(0.01)
+
+
+def test_a_burst_longer_than_the_silence_is_still_stale_while_live_frames_arrive():
+    """10 replayed frames 0.9 ms apart span 9 ms: every live frame accepted in between restarts
+    the silence (and the candidate run), so the burst never completes one."""
+    guard = FrameGuard(ENC, resync_after=3)
+    live = timed(range(0, 30))
+    burst = [frame(c, timestamp=5.05e-3 + k * 0.9e-3) for k, c in enumerate(range(150, 160))]
+    codes = run(guard, interleave(live, burst)[0])
+    assert codes.count(STALE) == 10 and codes.count(ACCEPTED) == 30 and guard.resyncs == 0
+
+
+@pytest.mark.parametrize("resync_after", [1, 3, 5])
+@pytest.mark.parametrize("gap_s", [1e-3, 10e-3, 2.0])
+def test_a_genuine_restart_after_silence_resyncs_after_resync_after_frames(resync_after, gap_s):
+    """The old sequence stops; the restarted sender's first frame comes ``gap_s`` after the last
+    accepted one. Resync on frame ``resync_after``, or on the first one that is 2.5 ms after the
+    last accepted frame if that is later."""
+    guard = FrameGuard(ENC, resync_after=resync_after)
+    assert run(guard, timed(range(100, 110))) == [ACCEPTED] * 10
+    last = 9e-3
+    codes = run(guard, timed(range(0, 8), t0=last + gap_s))
+    # index of the resync frame: a 1 ms gap reaches 2.5 ms of silence on the 3rd frame (3 ms)
+    first = {1e-3: {1: 2, 3: 2, 5: 4}, 10e-3: {1: 0, 3: 2, 5: 4}, 2.0: {1: 0, 3: 2, 5: 4}}
+    first = first[gap_s][resync_after]
+    assert codes == [STALE] * first + [ACCEPTED] * (8 - first)
+    assert guard.resyncs == 1 and guard.counter == 7
+
+
+def test_resync_silence_is_derived_from_the_dbc_cycle_time_and_configurable():
+    assert FrameGuard(ENC).resync_silence_s == pytest.approx(2.5e-3)
+    assert FrameGuard(CODECS.bench_heartbeat).resync_silence_s == pytest.approx(0.25)
+    assert FrameGuard(CODECS.bench_emergency).resync_silence_s == 0.0
+    assert FrameGuard(ENC, resync_silence_s=0.010).resync_silence_s == 0.010
+    # 0 turns the condition off: the old counter-only rule, taken over by a burst of 3.
+    guard = FrameGuard(ENC, resync_silence_s=0.0)
+    live = timed(range(200, 230))
+    burst = [frame(c, timestamp=live[10].timestamp + (k + 1) * 20e-6)
+             for k, c in enumerate([5, 6, 7])]
+    codes = run(guard, interleave(live, burst)[0])
+    assert guard.resyncs >= 1 and codes[11:14] == [STALE, STALE, ACCEPTED]
+    # A longer silence delays a restart's resync accordingly (10 ms: the 11th frame at 1 ms).
+    guard = FrameGuard(ENC, resync_silence_s=0.010)
+    run(guard, timed([50]))
+    codes = run(guard, timed(range(0, 12), t0=1e-3))
+    assert codes.index(ACCEPTED) == 9 and guard.resyncs == 1
+    for bad in (-1e-3, float("nan"), 1e4):
+        with pytest.raises(ValueError, match="resync_silence_s"):
+            FrameGuard(ENC, resync_silence_s=bad)
+
+
+def test_frames_without_receive_timestamps_never_resync():
+    """python-can's default timestamp is 0.0: no silence can be measured, so the guard never
+    follows a new sequence (safe side: the receiver's frame timeout trips instead)."""
+    guard = FrameGuard(ENC)
+    codes = run(guard, [frame(c) for c in [10, 11, 12] + list(range(100, 120))])
+    assert codes == [ACCEPTED] * 3 + [STALE] * 20 and guard.resyncs == 0
+    missing = frame(101)
+    missing.timestamp = None
+    assert guard.check(missing) == STALE
 
 
 def test_late_frames_by_timestamp():

@@ -78,10 +78,12 @@ def test_guard_sequence_invariants_and_liveness(history, start, max_delta, resyn
     enc = CODECS.encoder_position
     guard = FrameGuard(enc, max_delta=max_delta, resync_after=resync_after)
 
+    clock = iter(range(1, 10_000))   # one frame per ms (receive timestamps)
+
     def send(counter):
         data = enc.pack(0.0, 1, counter)
         return guard.check(can.Message(arbitration_id=enc.frame_id, data=data,
-                                       is_extended_id=False))
+                                       is_extended_id=False, timestamp=next(clock) * 1e-3))
 
     accepted = []
     expected_lost = 0
@@ -99,7 +101,9 @@ def test_guard_sequence_invariants_and_liveness(history, start, max_delta, resyn
     assert sum(counts[r] for r in ("accepted", "repeated", "stale")) == len(history)
     assert counts["accepted"] == len(accepted) and counts["resyncs"] == resyncs
     assert counts["lost"] == expected_lost
-    # Liveness: an in-sequence run is accepted after at most resync_after + 1 frames (the +1:
-    # the run may pass through the last accepted counter once, which is a repeat).
-    codes = [send((start + i) % 256) for i in range(resync_after + 1)]
+    # Liveness: once the old sequence has stopped, an in-sequence run at 1 ms is accepted after
+    # at most max(resync_after, 3) + 1 frames (3: the 3rd frame is 3 ms >= resync_silence_s =
+    # 2.5 ms after the last accepted one; +1: the run may pass through the last accepted
+    # counter once, which is a repeat).
+    codes = [send((start + i) % 256) for i in range(max(resync_after, 3) + 1)]
     assert codes[-1] == 0

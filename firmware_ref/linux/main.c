@@ -322,8 +322,10 @@ static void heartbeat(ctl_t *c, int64_t now_ns, int force, uint8_t flags)
     send_frame(c, HILFW_ID_CONTROLLER_HEARTBEAT, d);
 }
 
-/* Handle one received frame (now_ns: the time base of the node). */
-static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t cycle)
+/* Handle one received frame (now_ns: the time base of the node; rx_us: when it was read, on
+ * CLOCK_MONOTONIC, for the guards' resync silence). */
+static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t cycle,
+                   uint64_t rx_us)
 {
     const uint32_t id = fr->can_id & CAN_SFF_MASK;
     const uint32_t flags = ((fr->can_id & CAN_RTR_FLAG) ? HILFW_FRAME_REMOTE : 0u) |
@@ -332,13 +334,13 @@ static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t
         return;
     }
     if (id == HILFW_ID_ENCODER_POSITION) {
-        if (hilfw_guard_check(&c->enc, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+        if (hilfw_guard_check(&c->enc, fr->data, fr->can_dlc, flags, rx_us) == HILFW_RX_ACCEPTED) {
             hilfw_encoder_position m;
             hilfw_unpack_encoder_position(fr->data, &m);
             hilfw_node_encoder(&c->node, (double)m.position);
         }
     } else if (id == HILFW_ID_CHAMBER_PRESSURES) {
-        const hilfw_rx_reason r = hilfw_guard_check(&c->prs, fr->data, fr->can_dlc, flags);
+        const hilfw_rx_reason r = hilfw_guard_check(&c->prs, fr->data, fr->can_dlc, flags, rx_us);
         if (r == HILFW_RX_ACCEPTED) {
             hilfw_chamber_pressures m;
             hilfw_unpack_chamber_pressures(fr->data, &m);
@@ -350,19 +352,19 @@ static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t
             c->prs_trigger = 3; /* a rejected trigger still advances one tick (as Python) */
         }
     } else if (id == HILFW_ID_BENCH_HEARTBEAT) {
-        if (hilfw_guard_check(&c->hb, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+        if (hilfw_guard_check(&c->hb, fr->data, fr->can_dlc, flags, rx_us) == HILFW_RX_ACCEPTED) {
             hilfw_heartbeat m;
             hilfw_unpack_heartbeat(fr->data, &m);
             hilfw_node_bench_heartbeat(&c->node, now_ns, cycle, m.state, m.fault_code);
         }
     } else if (id == HILFW_ID_BENCH_EMERGENCY) {
-        if (hilfw_guard_check(&c->em, fr->data, fr->can_dlc, flags) == HILFW_RX_ACCEPTED) {
+        if (hilfw_guard_check(&c->em, fr->data, fr->can_dlc, flags, rx_us) == HILFW_RX_ACCEPTED) {
             hilfw_emergency m;
             hilfw_unpack_emergency(fr->data, &m);
             hilfw_node_bench_emergency(&c->node, now_ns, cycle, m.fault_code);
         }
     } else if (id == HILFW_ID_ACCELEROMETER) {
-        (void)hilfw_guard_check(&c->acc, fr->data, fr->can_dlc, flags); /* counted, unused */
+        (void)hilfw_guard_check(&c->acc, fr->data, fr->can_dlc, flags, rx_us); /* counted, unused */
     } else {
         c->unknown++;
     }
@@ -372,7 +374,7 @@ static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
 {
     struct can_frame fr;
     while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
-        handle(c, &fr, now_ns, cycle);
+        handle(c, &fr, now_ns, cycle, (uint64_t)(mono_ns() / 1000));
     }
 }
 
@@ -416,7 +418,7 @@ static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
             continue;
         }
         while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
-            handle(c, &fr, next_ns, cycle);
+            handle(c, &fr, next_ns, cycle, (uint64_t)(mono_ns() / 1000));
             if (c->prs_trigger != 0) {
                 int advance = 1;
                 c->consecutive_stalls = 0;
@@ -501,7 +503,7 @@ static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t
         }
         now = mono_ns();
         while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
-            handle(c, &fr, now, 0);
+            handle(c, &fr, now, 0, (uint64_t)(now / 1000));
         }
         if (c->node.enc_new) {
             arrivals[n++] = now; /* the socket was empty: this frame just arrived */
@@ -548,11 +550,13 @@ static int run_can(const options_t *o, hilfw_params *p)
     p->node.lockstep = o->lockstep != 0;
     p->node.auto_arm = o->arm != 0;
     hilfw_node_init(&c.node, &p->controller, &p->watchdog, &p->node);
-    hilfw_guard_init(&c.enc, HILFW_ID_ENCODER_POSITION, 15u, 3u, true);
-    hilfw_guard_init(&c.prs, HILFW_ID_CHAMBER_PRESSURES, 15u, 3u, true);
-    hilfw_guard_init(&c.hb, HILFW_ID_BENCH_HEARTBEAT, 15u, 3u, true);
-    hilfw_guard_init(&c.em, HILFW_ID_BENCH_EMERGENCY, 15u, 3u, false);
-    hilfw_guard_init(&c.acc, HILFW_ID_ACCELEROMETER, 15u, 3u, true);
+    /* resync silence: 2.5 DBC cycle times (1 ms sensor frames, 100 ms heartbeat) */
+    hilfw_guard_init(&c.enc, HILFW_ID_ENCODER_POSITION, 15u, 3u, HILFW_RESYNC_SILENCE_US, true);
+    hilfw_guard_init(&c.prs, HILFW_ID_CHAMBER_PRESSURES, 15u, 3u, HILFW_RESYNC_SILENCE_US, true);
+    hilfw_guard_init(&c.hb, HILFW_ID_BENCH_HEARTBEAT, 15u, 3u, 100u * HILFW_RESYNC_SILENCE_US,
+                     true);
+    hilfw_guard_init(&c.em, HILFW_ID_BENCH_EMERGENCY, 15u, 3u, 0u, false);
+    hilfw_guard_init(&c.acc, HILFW_ID_ACCELEROMETER, 15u, 3u, HILFW_RESYNC_SILENCE_US, true);
     c.last_hb_state = -1;
     c.last_prs_raw = -1;
     c.last_hb_ns = -1000000000000LL;

@@ -59,12 +59,13 @@ bool hilfw_crc_ok(uint32_t can_id, const uint8_t *data, uint8_t len)
 }
 
 bool hilfw_guard_init(hilfw_guard *g, uint32_t can_id, uint8_t max_delta, uint8_t resync_after,
-                      bool check_sequence)
+                      uint32_t resync_silence_us, bool check_sequence)
 {
     memset(g, 0, sizeof *g);
     g->can_id = can_id;
     g->max_delta = max_delta;
     g->resync_after = resync_after;
+    g->resync_silence_us = resync_silence_us;
     g->check_sequence = check_sequence;
     hilfw_guard_reset(g);
     return max_delta >= 1u && max_delta <= 254u && resync_after >= 1u;
@@ -76,10 +77,11 @@ void hilfw_guard_reset(hilfw_guard *g)
     g->last = 0u;
     g->candidate = -1;
     g->run = 0u;
+    g->last_us = 0u;
 }
 
 hilfw_rx_reason hilfw_guard_check(hilfw_guard *g, const uint8_t *data, uint8_t len,
-                                  uint32_t flags)
+                                  uint32_t flags, uint64_t rx_time_us)
 {
     uint8_t counter;
     if (flags & HILFW_FRAME_REMOTE) {
@@ -116,7 +118,11 @@ hilfw_rx_reason hilfw_guard_check(hilfw_guard *g, const uint8_t *data, uint8_t l
                 g->run = 1u;
             }
             g->candidate = (int16_t)counter;
-            if (g->run < g->resync_after) {
+            /* Resync only once the old sequence is silent: a replayed burst is interleaved
+             * with the live stream (rx_time_us < last_us: a clock step, never silence). */
+            if (g->run < g->resync_after ||
+                (g->resync_silence_us != 0u &&
+                 (rx_time_us < g->last_us || rx_time_us - g->last_us < g->resync_silence_us))) {
                 g->counts[HILFW_RX_STALE]++;
                 return HILFW_RX_STALE;
             }
@@ -128,6 +134,7 @@ hilfw_rx_reason hilfw_guard_check(hilfw_guard *g, const uint8_t *data, uint8_t l
     }
     g->synced = true;
     g->last = counter;
+    g->last_us = rx_time_us;
     g->candidate = -1;
     g->run = 0u;
     g->counts[HILFW_RX_ACCEPTED]++;

@@ -39,7 +39,10 @@ bool hilfw_crc_ok(uint32_t can_id, const uint8_t *data, uint8_t len);
  *   4. alive counter (if check_sequence), delta = (counter - last) mod 256 from the last
  *      accepted frame: first frame since reset accepted; delta 0 -> REPEATED; 1..max_delta
  *      accepted (delta - 1 frames lost); otherwise STALE, until resync_after consecutive
- *      in-sequence stale frames resynchronise the guard on the new sequence.
+ *      in-sequence stale frames resynchronise the guard on the new sequence, and only if no
+ *      frame was accepted for at least resync_silence_us before the frame that completes the
+ *      run (rx_time_us: the frame's receive time). A replayed burst interleaved with the live
+ *      stream therefore never takes it over; a restarted sender (old sequence silent) does.
  * Python's optional LATE check (frame age) is not done here: in the firmware the watchdog's
  * frame timeouts play that role.
  */
@@ -73,22 +76,29 @@ typedef struct {
     uint8_t last;           /* alive counter of the last accepted frame */
     int16_t candidate;      /* counter of the last stale frame, -1 if none */
     uint32_t run;           /* consecutive in-sequence stale frames */
+    uint32_t resync_silence_us; /* no accepted frame for this long before a resync (0: off) */
+    uint64_t last_us;       /* receive time of the last accepted frame (us) */
     uint32_t counts[HILFW_RX_N_REASONS]; /* frames by reason; counts[0] = accepted */
     uint32_t lost;          /* frames missing between accepted ones */
     uint32_t skips;         /* accepted frames that followed a gap */
     uint32_t resyncs;
 } hilfw_guard;
 
-/** Guard for can_id; max_delta in 1..254, resync_after >= 1 (returns false otherwise). */
+/** Guard for can_id; max_delta in 1..254, resync_after >= 1 (returns false otherwise);
+ * resync_silence_us: 2.5 cycle times by default (HILFW_RESYNC_SILENCE_US for 1 ms frames). */
 bool hilfw_guard_init(hilfw_guard *g, uint32_t can_id, uint8_t max_delta, uint8_t resync_after,
-                      bool check_sequence);
+                      uint32_t resync_silence_us, bool check_sequence);
+
+/** Default resync silence of a 1 ms frame: 2.5 periods (hil.frames.RESYNC_SILENCE_PERIODS). */
+#define HILFW_RESYNC_SILENCE_US 2500u
 
 /** Forget the sequence state (counters are kept). */
 void hilfw_guard_reset(hilfw_guard *g);
 
-/** Classify and count one frame of g->can_id (flags: HILFW_FRAME_*). */
+/** Classify and count one frame of g->can_id (flags: HILFW_FRAME_*; rx_time_us: its receive
+ * time in microseconds on a monotonic clock, used only for the resync silence). */
 hilfw_rx_reason hilfw_guard_check(hilfw_guard *g, const uint8_t *data, uint8_t len,
-                                  uint32_t flags);
+                                  uint32_t flags, uint64_t rx_time_us);
 
 /** Frames rejected so far, all reasons. */
 uint32_t hilfw_guard_rejected(const hilfw_guard *g);
