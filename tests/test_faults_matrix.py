@@ -24,9 +24,6 @@ from hil.fault_matrix import CASES
 ROOT = Path(__file__).resolve().parents[1]
 BY_NAME = {c.name: c for c in CASES}
 
-GAP_REPLAY = ("FrameGuard resynchronises on 3 consecutive in-sequence stale frames "
-              "(hil/frames.py, resync_after=3): a burst of 3 replayed frames takes the stream over")
-
 
 @pytest.fixture(scope="module")
 def matrix(tmp_path_factory):
@@ -109,8 +106,9 @@ def test_replayed_encoder_frames_are_never_used(matrix):
     _ok(row)
 
 
-@pytest.mark.xfail(strict=True, reason=GAP_REPLAY)
 def test_a_burst_of_replayed_frames_is_never_used(matrix):
+    """3 old frames back to back amid the live stream: the guard's resync needs 2.5 ms without
+    an accepted frame (resync_silence_s), which the live stream never leaves."""
     row = matrix["encoder-replay-burst"]
     assert row["replayed_frames_used"] == 0, row["measured"]
     _ok(row)
