@@ -46,6 +46,7 @@ __all__ = ["RunError", "RUN_SCHEMA", "load_run_settings", "run_hil", "analyse", 
            "build_controller", "DEFAULT_RUN_CONFIG"]
 
 DEFAULT_RUN_CONFIG = CONFIGS / "run.toml"
+LOG_RECEIVE_BUFFER_BYTES = 1 << 26  # frame logger socket (granted beyond rmem_max only as root)
 
 
 class RunError(RuntimeError):
@@ -482,8 +483,9 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                         rt=rt, cpu=1 if rt and (os.cpu_count() or 1) >= 2 else None,
                         firmware=firmware)
     log_path = run_dir / f"frames.{log_format}"
-    log_bus = buses.open_bus(plan, receive_buffer_bytes=1 << 22)
-    _raise_udp_buffer(log_bus)
+    # The frame logger must not lose frames when it falls behind a burst (a rogue flood on
+    # udp_multicast runs far above any real bus's frame rate): a 64 MiB receive buffer.
+    log_bus = buses.open_bus(plan, receive_buffer_bytes=LOG_RECEIVE_BUFFER_BYTES)
     logger = can.Logger(str(log_path))
     hb = _heartbeat_listener(codecs)
     notifier = can.Notifier(log_bus, [logger, hb], timeout=0.1)
@@ -558,17 +560,6 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                              procs)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return RunResult(run_dir, summary)
-
-
-def _raise_udp_buffer(bus) -> None:
-    """udp_multicast: a larger receive buffer so a stalled reader does not lose frames."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is not None:
-        from hil.buses import raise_receive_buffer
-        try:
-            raise_receive_buffer(sock, 1 << 22)
-        except OSError:
-            pass
 
 
 def _install_stop_handlers() -> threading.Event:
