@@ -52,6 +52,7 @@ import numpy as np
 
 from hil.errors import UserInputError
 from hil.paths import ROOT
+from hil.procs import descendants
 
 __all__ = ["DOC_START", "DOC_END", "write_doc_table", "Case", "CASES", "case_names", "run_matrix", "run_case", "analyse_case",
            "commands_out_of_range", "frames_lost", "table_markdown"]
@@ -204,30 +205,9 @@ def write_run_config(path: Path, recovery: str) -> dict:
     return settings
 
 
-def _descendants(pid: int) -> list[int]:
-    """PIDs of all live descendants of ``pid`` (Linux /proc)."""
-    parents: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat", encoding="ascii", errors="replace") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if fields[0] != "Z":
-            parents[int(entry)] = int(fields[1])
-    out, frontier = [], [pid]
-    while frontier:
-        nxt = [p for p, pp in parents.items() if pp in frontier]
-        out += nxt
-        frontier = nxt
-    return out
-
-
 def _node_pid(root_pid: int, kind: str) -> int | None:
     """PID of the ``python -m cli <kind>`` node started (indirectly) by ``root_pid``."""
-    for pid in _descendants(root_pid):
+    for pid in descendants(root_pid):
         try:
             argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
         except OSError:

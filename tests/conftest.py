@@ -7,26 +7,12 @@ import time
 
 import pytest
 
+from hil.procs import children
+
 
 def _children() -> set[int]:
     """PIDs of this process's live children (Linux /proc)."""
-    me = os.getpid()
-    kids = set()
-    try:
-        entries = os.listdir("/proc")
-    except OSError:
-        return kids
-    for entry in entries:
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat", encoding="ascii", errors="replace") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == me and fields[0] != "Z":
-            kids.add(int(entry))
-    return kids
+    return children(os.getpid())
 
 
 @pytest.fixture(autouse=True)
