@@ -29,7 +29,6 @@ duplicates change how many commands are awaited, never the timing.
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 from collections import deque
@@ -50,7 +49,7 @@ from hil.rt.mapped import MappedRecords
 from hil.rt.states import FaultCode, State
 
 __all__ = ["BenchNode", "BenchOptions", "BENCH_RECORD", "FLAG_WATCHDOG", "FLAG_END_STOP",
-           "FLAG_FAULT_INJECTION", "FLAG_LOCKSTEP", "install_stop_handlers"]
+           "FLAG_FAULT_INJECTION", "FLAG_LOCKSTEP"]
 
 FLAG_WATCHDOG = 0x01
 FLAG_END_STOP = 0x02
@@ -103,16 +102,6 @@ class BenchOptions:
     record_path: Path | None = None
     summary_path: Path | None = None
     capacity: int | None = None
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` (the loop then ends cleanly and flushes its logs)."""
-
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 class BenchNode:

@@ -48,8 +48,9 @@ def command(interface, channel, clock, duration, scenario, fault, bench_config, 
     """
     from bench_sim.faults import Scenario, load_scenario, parse_fault_flag
     from bench_sim.params import load_bench_params
-    from bench_sim.process import BenchNode, BenchOptions, install_stop_handlers
+    from bench_sim.process import BenchNode, BenchOptions
     from hil import buses
+    from hil.commands import install_stop_handlers, run_node
     from hil.frames import load_codecs
     from hil.launcher import load_run_settings
     from hil.rt.clocks import make_clock
@@ -76,11 +77,7 @@ def command(interface, channel, clock, duration, scenario, fault, bench_config, 
     node = BenchNode(bus, codecs, params, clk, scen, opts)
     node.realtime_granted = granted
     install_stop_handlers(node.stop_event)
-    try:
-        result = node.run()
-    finally:
-        bus.shutdown()
-    result["realtime_granted"] = granted
+    result = run_node(node, bus, granted)
     if as_json:
         click.echo(json.dumps(result, indent=2, default=str))
     else:

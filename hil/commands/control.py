@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import signal
 from pathlib import Path
 
 import click
@@ -62,6 +61,7 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
     restarts with a ramp-in from the measured position).
     """
     from hil import buses
+    from hil.commands import install_stop_handlers, run_node
     from hil.frames import load_codecs
     from hil.launcher import build_controller, control_node_from_settings, load_run_settings
     from hil.rt.sched import apply_realtime
@@ -104,20 +104,8 @@ def command(interface, channel, bitrate, clock, test, diff, duration, arm, firmw
         node.options.arm_timeout_s = None
     node.realtime_granted = granted
 
-    def stop(signum, frame):
-        node.stop_event.set()
-
-    def rearm(signum, frame):
-        node.rearm_event.set()
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGUSR1, rearm)
-    try:
-        result = node.run()
-    finally:
-        bus.shutdown()
-    result["realtime_granted"] = granted
+    install_stop_handlers(node.stop_event, rearm=node.rearm_event)
+    result = run_node(node, bus, granted)
     if as_json:
         click.echo(json.dumps(result, indent=2, default=str))
     else:
