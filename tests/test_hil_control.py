@@ -15,6 +15,7 @@ from hil.rt.clocks import make_clock
 from hil.rt.mapped import load_records
 from hil.rt.states import State
 
+from hil_helpers import run_bench_and_controller
 from test_hil_virtual import CFG, CODECS, PARAMS
 
 
@@ -27,15 +28,7 @@ def run(tmp_path, controller, x0=None, duration=1.0, **options):
     opts.update(options)
     node = ControlNode(bus_c, CODECS, controller, make_clock("lockstep", 1e-3),
                        options=ControlOptions(**opts))
-    th = threading.Thread(target=bench.run)
-    th.start()
-    try:
-        summary = node.run()
-    finally:
-        bench.stop_event.set()
-        th.join(timeout=20)
-        bus_b.shutdown()
-        bus_c.shutdown()
+    summary = run_bench_and_controller(bench, node, bus_b, bus_c)
     return summary, load_records(tmp_path / "control.npy"), load_records(tmp_path / "bench.npy")
 
 

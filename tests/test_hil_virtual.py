@@ -3,7 +3,6 @@
 Lockstep makes every run deterministic, so fault windows, reject counts and the closed loop can
 be checked exactly, through the real codecs, guards and python-can bus.
 """
-import threading
 
 import can
 import numpy as np
@@ -18,6 +17,8 @@ from hil.frames import load_codecs
 from hil.rt.clocks import make_clock
 from hil.rt.mapped import load_records
 from hil.rt.states import FaultCode, State, Supervisor, WatchdogConfig
+
+from hil_helpers import run_bench_and_controller
 
 CODECS = load_codecs()
 PARAMS = load_bench_params()
@@ -36,15 +37,7 @@ def run_lockstep(tmp_path, duration, faults=(), arm_after=1, channel="t", **wd):
                        ControlOptions(duration_s=duration, arm_after=arm_after,
                                       jitter_path=tmp_path / "jitter.npy",
                                       signals_path=tmp_path / "control.npy"))
-    th = threading.Thread(target=bench.run)
-    th.start()
-    try:
-        summary = node.run()
-    finally:
-        bench.stop_event.set()
-        th.join(timeout=20)
-        bus_b.shutdown()
-        bus_c.shutdown()
+    summary = run_bench_and_controller(bench, node, bus_b, bus_c)
     control = load_records(tmp_path / "control.npy", CONTROL_RECORD)
     truth = load_records(tmp_path / "bench.npy", BENCH_RECORD)
     return summary, bench.summary(), control, truth, ctrl
