@@ -17,6 +17,7 @@ import pytest
 
 from hil.buses import netns_available
 from hil.frames import load_codecs
+from hil.procs import children
 from hil.rt import jitter
 from hil.rt.mapped import load_records
 
@@ -58,6 +59,31 @@ def _valve_commands(log_path):
     return out
 
 
+def _interrupted_run(out, interrupt):
+    """Start a 60 s `hil run --json` into ``out`` and interrupt it.
+
+    Waits (60 s at most) for the controller's control.npy, calls ``interrupt(proc)``, then
+    collects the output (60 s at most); the run is killed if any of that fails.
+
+    Returns:
+        ``(proc, stdout, stderr)``.
+    """
+    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=_env())
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "control.npy").exists():
+            time.sleep(0.1)
+        interrupt(proc)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc, stdout, stderr
+
+
 def test_lockstep_run_between_two_processes(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(HIL + ["run", "--clock", "lockstep", "--duration", "1.5", "--out",
@@ -88,21 +114,13 @@ def test_lockstep_run_between_two_processes(tmp_path):
 
 def test_sigterm_mid_run_leaves_complete_logs_and_zero_volts(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT, env=_env())
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "control.npy").exists():
-            time.sleep(0.1)
+
+    def interrupt(proc):
         assert (out / "control.npy").exists(), "the controller did not start"
         time.sleep(2.0)  # mid-run
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+
+    proc, stdout, stderr = _interrupted_run(out, interrupt)
     assert proc.returncode == 0, stderr[-3000:]
     summary = _summary(stdout, stderr)
     control = summary["control"]
@@ -120,39 +138,28 @@ def test_sigterm_mid_run_leaves_complete_logs_and_zero_volts(tmp_path):
 
 
 def _child_with(parent: int, word: str) -> int | None:
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
+    """PID of a live child of ``parent`` whose argv holds ``word`` (None if there is none)."""
+    for pid in sorted(children(parent)):
         try:
-            with open(f"/proc/{entry}/stat") as fh:
-                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-            with open(f"/proc/{entry}/cmdline", "rb") as fh:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
                 argv = fh.read().split(b"\0")
-        except (OSError, ValueError, IndexError):
+        except OSError:
             continue
-        if ppid == parent and word.encode() in argv:
-            return int(entry)
+        if word.encode() in argv:
+            return pid
     return None
 
 
 def test_bench_killed_mid_run_controller_goes_safe_and_run_fails(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT, env=_env())
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "control.npy").exists():
-            time.sleep(0.1)
+
+    def kill_bench(proc):
         time.sleep(1.5)
         bench = _child_with(proc.pid, "bench")
         assert bench is not None, "bench process not found"
         os.kill(bench, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+
+    proc, stdout, stderr = _interrupted_run(out, kill_bench)
     assert proc.returncode == 1, stderr[-2000:]
     summary = _summary(stdout, stderr)
     assert any("bench process failed (killed by signal 9)" in f for f in summary["failures"])
@@ -183,22 +190,14 @@ def test_bench_killed_mid_run_controller_goes_safe_and_run_fails(tmp_path):
 
 def test_controller_killed_mid_run_bench_centres_its_spool(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(HIL + ["run", "--duration", "60", "--out", str(out), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT, env=_env())
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "control.npy").exists():
-            time.sleep(0.1)
+
+    def kill_controller(proc):
         time.sleep(1.5)
         controller = _child_with(proc.pid, "control")
         assert controller is not None, "controller process not found"
         os.kill(controller, signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+
+    proc, stdout, stderr = _interrupted_run(out, kill_controller)
     assert proc.returncode == 1, stderr[-2000:]
     summary = _summary(stdout, stderr)
     assert any("control process failed (killed by signal 9)" in f for f in summary["failures"])
