@@ -43,13 +43,12 @@ Validation uses :mod:`hil.config`; a bad key, kind, frame or value raises
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hil.config import ConfigError, Field, validate
+from hil.config import ConfigError, Field, read_toml, validate
 from hil.paths import SCENARIOS
 
 __all__ = ["Fault", "Scenario", "FaultInjector", "load_scenario", "parse_fault_flag", "KINDS",
@@ -200,13 +199,7 @@ def load_scenario(path: str | Path, _seen: tuple = ()) -> Scenario:
     if resolved in _seen:
         raise ConfigError(str(path), "include", "include cycle: " +
                           " -> ".join(str(p) for p in _seen + (resolved,)))
-    try:
-        text = path.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "", f"not valid TOML: {exc}") from None
+    data, text = read_toml(path)
     for key in data:
         if key not in SCENARIO_SCHEMA_TOP:
             raise ConfigError(str(path), key, "unknown key; allowed keys here: "

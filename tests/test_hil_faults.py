@@ -60,6 +60,13 @@ def test_includes_compose_and_cycles_are_refused(tmp_path):
         load_scenario("no_such_scenario")
 
 
+def test_a_scenario_that_is_not_toml_is_refused_with_its_line(tmp_path):
+    bad = write(tmp_path, 'description = "x"\n[[fault]\n', "bad.toml")
+    with pytest.raises(ConfigError, match=r"bad\.toml:2: not valid TOML") as info:
+        load_scenario(bad)
+    assert info.value.line == 2
+
+
 def test_fault_flags():
     f = parse_fault_flag("drop,frame=EncoderPosition,start_s=1,duration_s=0.02,every=2")
     assert (f.kind, f.frame, f.start_s, f.end_s, f.every) == ("drop", "EncoderPosition", 1.0,
