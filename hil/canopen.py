@@ -44,7 +44,7 @@ import can
 from hil.errors import UserInputError
 from hil.frames import (ACCEPTED, EXTENDED_ID, FD_FRAME, REASONS, REMOTE, REPEATED, STALE,
                         WRONG_LENGTH, ReasonCounts, SignalSpec, _FORMAT, _Scaling, _check_signal,
-                        _raw_limits, _to_raw)
+                        _raw_limits, _to_raw, read_dbc)
 from hil.paths import CONFIGS
 
 __all__ = ["CANOPEN_DBC", "CanopenProfile", "PdoCodec", "PdoGuard", "SyncGuard",
@@ -210,15 +210,8 @@ def load_canopen_codecs(dbc_path: str | Path | None = None, *, encoder_node: int
         UserInputError: missing file, message or signal, a different layout, a COB-ID that is
             not the predefined one, a node ID outside 1..127, or two nodes with one ID.
     """
-    import cantools
-
     path = Path(dbc_path) if dbc_path is not None else CANOPEN_DBC
-    try:
-        database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-    except FileNotFoundError:
-        raise UserInputError(f"{path}: DBC file not found") from None
-    except Exception as exc:
-        raise UserInputError(f"{path}: not a valid DBC file: {exc}") from None
+    database = read_dbc(path)
     if not rated_voltage_v > 0:
         raise UserInputError(f"rated_voltage_v must be > 0 V, got {rated_voltage_v}")
     overrides = {"encoder_node": encoder_node, "valve_node": valve_node,

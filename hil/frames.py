@@ -58,6 +58,7 @@ from hil.errors import UserInputError
 from hil.paths import DBC_FILE
 
 __all__ = [
+    "read_dbc",
     "SignalSpec", "MessageCodec", "FrameCodecs", "load_codecs", "ReasonCounts", "FrameGuard",
     "Dispatcher", "REASONS", "ACCEPTED", "WRONG_LENGTH", "BAD_CRC", "REPEATED", "STALE", "LATE", "REMOTE",
     "FD_FRAME", "EXTENDED_ID", "FRAME_LENGTH", "RESYNC_SILENCE_PERIODS", "to_microseconds",
@@ -418,6 +419,29 @@ def _build_codec(dbc_path: Path, msg, signals: tuple[SignalSpec, ...]) -> Messag
                         cycle / 1000.0 if cycle else None)
 
 
+def read_dbc(path: str | Path, strict: bool = True):
+    """Load a DBC file with cantools (at start-up only); every failure names the file.
+
+    Args:
+        path: the DBC file.
+        strict: cantools' strict mode (overlapping or out-of-frame signals are errors).
+
+    Raises:
+        UserInputError: the file is missing, unreadable or not a valid DBC.
+    """
+    import cantools  # only here: start-up cost, not needed by importers of the guards
+
+    path = Path(path)
+    try:
+        return cantools.database.load_file(str(path), database_format="dbc", strict=strict)
+    except FileNotFoundError:
+        raise UserInputError(f"{path}: DBC file not found") from None
+    except OSError as exc:
+        raise UserInputError(f"{path}: DBC file cannot be read: {exc}") from None
+    except Exception as exc:  # cantools raises several parse error types
+        raise UserInputError(f"{path}: not a valid DBC file: {exc}") from None
+
+
 def load_codecs(dbc_path: str | Path | None = None) -> FrameCodecs:
     """Read the DBC once and build every fast codec (call at start-up, never in the loop).
 
@@ -429,17 +453,8 @@ def load_codecs(dbc_path: str | Path | None = None) -> FrameCodecs:
             missing or laid out differently from what the fast codec (and the firmware) does. The
             message names the DBC file, the message and the signal.
     """
-    import cantools  # only here: start-up cost, not needed by importers of the guards
-
     path = Path(dbc_path) if dbc_path is not None else DBC_FILE
-    try:
-        database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-    except FileNotFoundError:
-        raise UserInputError(f"{path}: DBC file not found") from None
-    except OSError as exc:
-        raise UserInputError(f"{path}: DBC file cannot be read: {exc}") from None
-    except Exception as exc:  # cantools raises several parse error types
-        raise UserInputError(f"{path}: not a valid DBC file: {exc}") from None
+    database = read_dbc(path)
     codecs = {}
     for attr, (msg_name, signals) in EXPECTED_MESSAGES.items():
         try:

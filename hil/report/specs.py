@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.errors import UserInputError
+from hil.frames import read_dbc
 
 __all__ = ["FrameSpec", "load_specs"]
 
@@ -41,15 +42,10 @@ def load_specs(path: str | Path) -> dict[tuple[int, bool], FrameSpec]:
     Raises:
         UserInputError: the file is missing or not a DBC cantools can read.
     """
-    import cantools  # lazily: cantools' import takes ~0.3 s
-
     path = Path(path)
     if not path.is_file():
         raise UserInputError(f"{path}: DBC file not found")
-    try:
-        db = cantools.database.load_file(str(path), database_format="dbc")
-    except Exception as exc:  # noqa: BLE001 - cantools raises many types for a bad file
-        raise UserInputError(f"{path}: not a readable DBC file: {exc}") from None
+    db = read_dbc(path)
     specs = {}
     for m in db.messages:
         by_name = {s.name: s for s in m.signals}
