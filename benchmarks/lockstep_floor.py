@@ -6,9 +6,10 @@ Run inside a private network namespace (``benchmarks.bench_lockstep`` wraps it w
 The "bench" side sends two 8-byte frames (as EncoderPosition and ChamberPressures) and waits for
 one reply; the "controller" side waits for the second frame and answers with one (as
 ValveCommand). Both receive with :func:`hil.rt.busio.pending_reader` and the nodes' lockstep spin
-(busy-wait with ``sched_yield`` before blocking), and send with python-can's ``send``, as the
-nodes do. ``--listener``: a third process reads every frame in 2 ms batches, like ``hil run``'s
-frame logger. Prints one JSON line: the round trip per step (us), p50/p90/p99.
+(busy-wait with ``sched_yield`` before blocking), and send with
+:class:`hil.rt.busio.CommandSender` (one ``sendto`` of a datagram packed once), as the nodes
+do. ``--listener``: a third process reads every frame in 2 ms batches, like ``hil run``'s frame
+logger. Prints one JSON line: the round trip per step (us), p50/p90/p99.
 """
 from __future__ import annotations
 
@@ -36,17 +37,18 @@ def _bus():
 def _controller(steps: int, ready) -> None:
     import can
 
-    from hil.rt.busio import pending_reader
+    from hil.rt.busio import CommandSender, pending_reader
 
     bus = _bus()
     recv = pending_reader(bus).recv
-    reply = can.Message(arbitration_id=IDS[2], data=bytes(8), is_extended_id=False)
+    reply = CommandSender(bus, can.Message(arbitration_id=IDS[2], data=bytes(8),
+                                           is_extended_id=False))
     ready.set()
     answered = 0
     while answered < steps:
         msg = recv(2_000_000_000, SPIN_NS)
         if msg is not None and msg.arbitration_id == IDS[1]:
-            bus.send(reply)
+            reply.send()
             answered += 1
     bus.shutdown()
 
@@ -64,7 +66,7 @@ def _listener(stop) -> None:
 
 
 def main(steps: int, listener: bool) -> dict:
-    from hil.rt.busio import pending_reader
+    from hil.rt.busio import CommandSender, pending_reader
 
     ctx = multiprocessing.get_context("spawn")
     ready, stop = ctx.Event(), ctx.Event()
@@ -77,14 +79,15 @@ def main(steps: int, listener: bool) -> dict:
     import can
 
     recv = pending_reader(bus).recv
-    frames = [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in IDS[:2]]
+    frames = [CommandSender(bus, can.Message(arbitration_id=i, data=bytes(8),
+                                             is_extended_id=False)) for i in IDS[:2]]
     ready.wait(30)
     time.sleep(0.3)                        # the listener's socket joined too
     rtt = np.empty(steps)
     for k in range(steps):
         t0 = time.perf_counter_ns()
         for f in frames:
-            bus.send(f)
+            f.send()
         while True:
             msg = recv(2_000_000_000, SPIN_NS)
             if msg is not None and msg.arbitration_id == IDS[2]:

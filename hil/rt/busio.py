@@ -12,8 +12,10 @@ control law itself (measured in docs/hil.md, "Where the wake-up time goes").
 - ``read(handle, now_ns)``: hand every frame queued *now* to ``handle(msg, now_ns)`` and return
   how many; never blocks. On python-can's ``udp_multicast`` it is one ``recvmmsg(MSG_DONTWAIT)``
   (Linux) into preallocated buffers for up to ``slots`` frames, with the kernel receive
-  timestamps (``SO_TIMESTAMPNS``) python-can would have given, decoded by python-can's own
-  ``unpack_message``; python-can's software filters (``can_filters``) still apply.
+  timestamps (``SO_TIMESTAMPNS``) python-can would have given, decoded by
+  :func:`hil.rt.datagram.decode` (the common classic frame, without msgpack) or else by
+  python-can's own ``unpack_message``; python-can's software filters (``can_filters``) still
+  apply.
 - ``wait(timeout_ns)``: block until a frame can be read or the timeout passed (one ``ppoll``,
   nanosecond timeout, nothing allocated); True if a frame is there.
 - ``recv(timeout_ns)``: the next frame, or None after the timeout: ``bus.recv`` without its
@@ -45,6 +47,8 @@ import sys
 import time
 
 import can
+
+from hil.rt.datagram import decode
 
 __all__ = ["pending_reader", "PythonCanReader", "MmsgReader", "CommandSender", "BatchNotifier"]
 
@@ -237,12 +241,14 @@ class MmsgReader:
                 if flags & _MSG_TRUNC:
                     self.undecodable += 1
                     continue
-                try:
-                    msg = unpack(dview[i * size:i * size + length], {"timestamp": timestamp},
-                                 True)
-                except Exception:   # noqa: BLE001 - whatever msgpack/can.Message refuse
-                    self.undecodable += 1
-                    continue
+                raw = bytes(dview[i * size:i * size + length])
+                msg = decode(raw, timestamp)
+                if msg is None:
+                    try:
+                        msg = unpack(raw, {"timestamp": timestamp}, True)
+                    except Exception:   # noqa: BLE001 - whatever msgpack/can.Message refuse
+                        self.undecodable += 1
+                        continue
                 if msg.is_fd and not accept_fd:
                     continue   # python-can's udp_multicast drops FD frames on a CAN 2.0 bus
                 if filters is not None and not filters(msg):
@@ -270,11 +276,14 @@ class MmsgReader:
             if h.msg_flags & _MSG_TRUNC:
                 self.undecodable += 1
                 continue
-            try:
-                msg = self._unpack(self._dview[:length], {"timestamp": timestamp}, True)
-            except Exception:   # noqa: BLE001 - whatever msgpack/can.Message refuse
-                self.undecodable += 1
-                continue
+            raw = bytes(self._dview[:length])
+            msg = decode(raw, timestamp)
+            if msg is None:
+                try:
+                    msg = self._unpack(raw, {"timestamp": timestamp}, True)
+                except Exception:   # noqa: BLE001 - whatever msgpack/can.Message refuse
+                    self.undecodable += 1
+                    continue
             if msg.is_fd and not self._accept_fd:
                 continue
             if self._filters is not None and not self._filters(msg):
