@@ -75,13 +75,54 @@ def _lockstep_run(out: Path, seconds: float, profile: str, jit: str = "auto") ->
     b = b[b["wall_ns"] > 0]
     if len(b) > 1:
         order = np.argsort(b["cycle"], kind="stable")
-        t, w = b["t"][order], b["wall_ns"][order]
+        t, w = b["t"][order], np.asarray(b["wall_ns"][order], dtype=np.int64)
         wall = (w[-1] - w[0]) * 1e-9
         res["steps"] = int(len(b))
         res["run_wall_s"] = round(wall, 3)
         res["realtime_factor"] = round(float(t[-1] - t[0]) / wall, 3)
-        res["step_us_p50"] = round(float(np.median(np.diff(w))) * 1e-3, 1)
+        steps = np.diff(w) * 1e-3
+        res["step_us_p50"] = round(float(np.median(steps)), 1)
+        res["step_us_p90"] = round(float(np.percentile(steps, 90)), 1)
+        res["step_us_mean"] = round(float(steps.mean()), 1)
+        res["step_split_us_p50"] = _step_split(w, out)
     return res
+
+
+def _step_split(bench_wall_ns: np.ndarray, out: Path) -> dict | None:
+    """Where a lockstep step goes, from the two nodes' records (one monotonic clock).
+
+    Per controller cycle, against the bench step whose frames it answered (the last bench send
+    before the controller had its frames): ``frames_to_controller`` from the bench starting to
+    send the step's frames to the controller having read both (two sends, the bus, the
+    controller's wake-up and decoding); ``controller_cycle`` its law and the command's send
+    (the jitter log's compute time); ``command_to_next_frames`` from then to the bench starting
+    to send the next step's frames (the bus, the bench's reading of the command, its
+    bookkeeping and the next step's sensor frames). Medians, us; they do not add up to the
+    median step exactly.
+    """
+    try:
+        c = np.load(out / "control.npy", mmap_mode="r")
+        j = np.load(out / "jitter.npy", mmap_mode="r")
+        c = c[c["valid"] == 1]
+        j = j[j["valid"] == 1]
+        rx = np.asarray(c["wall_ns"][np.argsort(c["cycle"], kind="stable")], dtype=np.int64)
+        comp = np.asarray(j["compute_ns"][np.argsort(j["cycle"], kind="stable")],
+                          dtype=np.int64)
+    except (OSError, KeyError, ValueError):   # no such records (the CANopen profile's differ)
+        return None
+    n = min(len(rx), len(comp))
+    rx, comp = rx[:n], comp[:n]
+    idx = np.searchsorted(bench_wall_ns, rx) - 1
+    ok = (idx >= 0) & (idx + 1 < len(bench_wall_ns)) & (rx > 0)
+    ok[: n // 10] = False                  # the first tenth warms up
+    if ok.sum() < 100:
+        return None
+    idx, rx, comp = idx[ok], rx[ok], comp[ok]
+    to_ctrl = (rx - bench_wall_ns[idx]) * 1e-3
+    back = (bench_wall_ns[idx + 1] - rx - comp) * 1e-3
+    return {"frames_to_controller": round(float(np.median(to_ctrl)), 1),
+            "controller_cycle": round(float(np.median(comp)) * 1e-3, 1),
+            "command_to_next_frames": round(float(np.median(back)), 1)}
 
 
 def _mil(seconds: float, jit: str = "auto") -> dict:
@@ -125,6 +166,13 @@ def _median(rows: list, key: str):
     return float(np.median(vals)) if vals else None
 
 
+def _split_median(rows: list) -> dict | None:
+    splits = [r["step_split_us_p50"] for r in rows if r.get("step_split_us_p50")]
+    if not splits:
+        return None
+    return {k: round(float(np.median([sp[k] for sp in splits])), 1) for k in splits[0]}
+
+
 def run(quick: bool = False) -> dict:
     seconds, rounds = (3.0, 1) if quick else (10.0, 2)
     out: dict = {"scenario": "test 1, n2od", "seconds": seconds, "rounds": rounds,
@@ -153,6 +201,8 @@ def run(quick: bool = False) -> dict:
     out["native_jit_on"] = {"realtime_factor": f_jit,
                             "startup_s": _median(native_jit, "startup_s"),
                             "step_us_p50": _median(native_jit, "step_us_p50"),
+                            "step_us_mean": _median(native_jit, "step_us_mean"),
+                            "step_split_us_p50": _split_median(native_jit),
                             "over_default": round(f_jit / f_def, 3) if f_jit and f_def
                             else None}
     rtts = [f["round_trip_us"]["p50"] for f in floor if "round_trip_us" in f]
@@ -166,6 +216,8 @@ def run(quick: bool = False) -> dict:
         f = _median(rows, "realtime_factor")
         out[name] = {"realtime_factor": f, "startup_s": _median(rows, "startup_s"),
                      "step_us_p50": _median(rows, "step_us_p50"),
+                     "step_us_mean": _median(rows, "step_us_mean"),
+                     "step_split_us_p50": _split_median(rows),
                      "heartbeats_after_s": _median(rows, "heartbeats_after_s"),
                      "total_s": _median(rows, "total_s"),
                      "lockstep_over_mil": round(f / mil_f, 3) if f and mil_f else None}
