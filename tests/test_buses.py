@@ -365,6 +365,77 @@ def test_reexec_in_netns_restarts_the_program_inside_a_namespace():
     assert result.stdout.strip() == "inside True ['arg1']"
 
 
+@pytest.mark.netns
+def test_enter_private_netns_moves_this_process_in_place():
+    """No re-execution: the same process (pid), only lo visible, multicast looping back on it,
+    children inside too; a socket opened before stays in the host's namespace."""
+    require_netns()
+    script = textwrap.dedent("""
+        import json, os, socket, struct, subprocess, sys
+        from hil.can import buses
+        pid = os.getpid()
+        host_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        cookie = lambda s: struct.unpack("Q", s.getsockopt(socket.SOL_SOCKET, 71, 8))[0]
+        host_cookie = cookie(host_sock)   # SO_NETNS_COOKIE (Linux 5.14+): the socket's netns
+        entered = buses.enter_private_netns()
+        grp = "239.74.163.77"
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("", 43177))
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                      struct.pack("4sl", socket.inet_aton(grp), socket.INADDR_ANY))
+        rx.settimeout(5)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.sendto(b"hello", (grp, 43177))
+        child = subprocess.run([sys.executable, "-c",
+                                "import socket; print([n for _, n in socket.if_nameindex()])"],
+                               capture_output=True, text=True).stdout.strip()
+        print(json.dumps({"entered": entered, "same_pid": os.getpid() == pid,
+                          "host_sock_stays": cookie(host_sock) == host_cookie,
+                          "new_sock_inside": cookie(rx) != host_cookie,
+                          "names": [n for _, n in socket.if_nameindex()],
+                          "inside": buses.in_private_netns(), "env": os.environ.get(buses.NETNS_ENV),
+                          "got": rx.recv(16).decode(), "child": child}))
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=60, env={k: v for k, v in os.environ.items()
+                                             if k != buses.NETNS_ENV})
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["entered"] is True and report["same_pid"] is True
+    assert report["names"] == ["lo"] and report["inside"] is True and report["env"] == "1"
+    assert report["got"] == "hello"
+    assert report["child"] == "['lo']"
+    assert report["host_sock_stays"] is True and report["new_sock_inside"] is True
+
+
+@pytest.mark.netns
+def test_enter_private_netns_declines_with_another_thread_running():
+    """A namespace is a thread's: with a second Python thread it says False (re-exec instead)
+    and this process stays where it was."""
+    require_netns()
+    script = textwrap.dedent("""
+        import os, socket, threading
+        from hil.can import buses
+        stop = threading.Event()
+        t = threading.Thread(target=stop.wait); t.start()
+        names = socket.if_nameindex()
+        print(buses.enter_private_netns(), socket.if_nameindex() == names,
+              os.environ.get(buses.NETNS_ENV))
+        stop.set(); t.join()
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=60, env={k: v for k, v in os.environ.items()
+                                             if k != buses.NETNS_ENV})
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False True None"
+
+
+def test_enter_private_netns_refuses_to_nest(monkeypatch):
+    monkeypatch.setenv(buses.NETNS_ENV, "1")
+    with pytest.raises(buses.BusUnavailableError, match="refusing to nest"):
+        buses.enter_private_netns()
+
+
 # --- hil vcan --------------------------------------------------------------------------------
 
 

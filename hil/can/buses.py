@@ -8,7 +8,9 @@ API::
     plan = select_bus("pcan", "PCAN_USBBUS1", bitrate=1_000_000)   # the user's choice, no fallback
     print(plan.message)                      # one paragraph: what is used and why
     if plan.needs_netns:                     # udp_multicast fallback, not yet inside a namespace
-        reexec_in_netns()                    # never returns: the program restarts inside one
+        if not enter_private_netns():        # in place (False: another thread runs) ...
+            reexec_in_netns()                # ... else the program restarts inside one
+        plan = select_bus()                  # inside it now
     bus = open_bus(plan, can_filters=can_filters_for([0x020, 0x701]), receive_buffer_bytes=1 << 20)
 
     vcan_status("vcan0")  -> VcanStatus      # AF_CAN usable? vcan0 present and up? why not?
@@ -41,6 +43,7 @@ would leave through the machine's network interfaces) unless ``HIL_ALLOW_MULTICA
 from __future__ import annotations
 
 import configparser
+import ctypes
 import errno
 import json
 import os
@@ -62,8 +65,8 @@ __all__ = [
     "MULTICAST_GROUP", "VIRTUAL_CHANNEL", "TEST_AID_INTERFACES", "NETNS_ENV", "NETNS_SETUP",
     "select_bus", "open_bus", "can_filters_for", "raise_receive_buffer", "af_can_available",
     "link_info", "vcan_status", "netns_available", "netns_command", "in_private_netns",
-    "reexec_in_netns", "valid_interfaces", "is_physical", "receive_socket", "parse_bus_kwargs",
-    "bus_kwargs_texts",
+    "reexec_in_netns", "enter_private_netns", "valid_interfaces", "is_physical", "receive_socket",
+    "parse_bus_kwargs", "bus_kwargs_texts",
 ]
 
 DEFAULT_INTERFACE = "socketcan"
@@ -313,11 +316,63 @@ def netns_command(argv: Sequence[str]) -> list[str]:
             f'{setup} && export {NETNS_ENV}=1 && exec "$@"', "hil-netns", *argv]
 
 
+_CLONE_NEWNET = 0x40000000
+
+
+def enter_private_netns() -> bool:
+    """Move this process into a fresh private network namespace in place (no re-execution).
+
+    The same namespace :func:`netns_command` makes (only ``lo``, multicast on, 224.0.0.0/4 routed
+    to it): ``unshare(CLONE_NEWNET)`` on this thread, then the :data:`NETNS_SETUP` commands as
+    child processes (they inherit it), and ``HIL_NETNS=1`` in the environment for the children
+    to come. Sockets opened before stay in the host's namespace (``hil run --live`` relies on
+    that). It saves the re-executed program's second start (its imports: about 0.8 s of a
+    ``hil run``'s start-up here).
+
+    Returns:
+        True once inside; False if it cannot be done in place (another Python thread runs: the
+        namespace would be this thread's only), so :func:`reexec_in_netns` has to.
+
+    Raises:
+        BusUnavailableError: already inside one, namespaces are unavailable, or the setup failed
+            (this process is then back in its own namespace).
+    """
+    if os.environ.get(NETNS_ENV) == "1":
+        raise BusUnavailableError("already inside a private network namespace "
+                                  f"({NETNS_ENV}=1); refusing to nest another")
+    ok, reason = netns_available()
+    if not ok:
+        raise BusUnavailableError(f"cannot create a private network namespace: {reason}")
+    import threading
+
+    from hil.rt.libc import libc
+
+    lib = libc(use_errno=True)
+    if threading.active_count() > 1 or lib is None or not hasattr(lib, "setns"):
+        return False
+    home = os.open("/proc/self/ns/net", os.O_RDONLY)
+    try:
+        if lib.unshare(_CLONE_NEWNET) != 0:
+            raise BusUnavailableError("cannot create a private network namespace: unshare("
+                                      f"CLONE_NEWNET): {os.strerror(ctypes.get_errno())}")
+        for command in NETNS_SETUP:
+            done = subprocess.run(command.split(), capture_output=True, text=True, timeout=20)
+            if done.returncode != 0:
+                lib.setns(home, _CLONE_NEWNET)
+                raise BusUnavailableError(f"setting up the private network namespace: "
+                                          f"`{command}` failed: {done.stderr.strip()}")
+    finally:
+        os.close(home)
+    os.environ[NETNS_ENV] = "1"
+    return True
+
+
 def reexec_in_netns(argv: Sequence[str] | None = None) -> None:
     """Replace this process by itself (or ``argv``) running inside a fresh private namespace.
 
-    Used by ``hil run`` for the udp_multicast fallback: both nodes then start as children of the
-    re-executed launcher and share its namespace. Never returns.
+    What ``hil run`` and the others do for the udp_multicast fallback when
+    :func:`enter_private_netns` cannot (another thread runs); both nodes then start as children of
+    the re-executed launcher and share its namespace. Never returns.
 
     Raises:
         BusUnavailableError: already inside one (refuses to loop), or namespaces are unavailable.

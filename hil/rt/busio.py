@@ -39,7 +39,6 @@ reader or sender is built, and anything unexpected selects the plain python-can 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import socket
 import struct
@@ -49,6 +48,7 @@ import time
 import can
 
 from hil.rt.datagram import decode
+from hil.rt.libc import libc
 
 __all__ = ["pending_reader", "PythonCanReader", "MmsgReader", "CommandSender", "BatchNotifier"]
 
@@ -87,10 +87,10 @@ class _Timespec(ctypes.Structure):
 def _libc_functions():
     if not sys.platform.startswith("linux") or struct.calcsize("P") != 8:
         return None, None
+    lib = libc()
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        recvmmsg, ppoll = libc.recvmmsg, libc.ppoll
-    except (OSError, AttributeError):
+        recvmmsg, ppoll = lib.recvmmsg, lib.ppoll
+    except AttributeError:   # no libc (None), or one without them
         return None, None
     recvmmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int,
                          ctypes.c_void_p]

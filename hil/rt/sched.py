@@ -14,11 +14,11 @@ account some are refused, and the timing results must be read with that in mind.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import gc
 import os
 
 from hil.rt.sleep import reduce_timer_slack
+from hil.rt.libc import libc
 
 __all__ = ["apply_realtime", "restore_gc"]
 
@@ -27,11 +27,10 @@ _MCL_FUTURE = 2
 
 
 def _mlockall() -> tuple[bool, str]:
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    except OSError as exc:
-        return False, f"libc not found: {exc}"
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+    lib = libc(use_errno=True)
+    if lib is None:
+        return False, "libc not found"
+    if lib.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
         return True, "mlockall(MCL_CURRENT|MCL_FUTURE)"
     return False, os.strerror(ctypes.get_errno())
 

@@ -22,10 +22,11 @@ relative ``time.sleep`` and says so in :attr:`DeadlineSleeper.absolute`.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 import time
+
+from hil.rt.libc import libc
 
 __all__ = ["DeadlineSleeper", "sleep_until", "reduce_timer_slack", "timer_slack_ns",
            "CLOCK_MONOTONIC", "TIMER_ABSTIME"]
@@ -42,16 +43,7 @@ class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 
 
-def _libc():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    except OSError:
-        return None
-
-
-_LIBC = _libc()
+_LIBC = libc() if sys.platform.startswith("linux") else None
 
 
 def _clock_nanosleep():

@@ -2,8 +2,8 @@
 
 On a machine without vcan the fallback bus (python-can's udp_multicast) lives in a private
 network namespace that only ``hil run``'s processes share, so ``hil bench`` and ``hil control``
-cannot be started separately, nor ``candump``-like tools attached. ``--bus-only`` re-executes
-itself in such a namespace like a normal run, writes a run folder (``run.json`` with the bus and
+cannot be started separately, nor ``candump``-like tools attached. ``--bus-only`` moves
+itself into such a namespace like a normal run, writes a run folder (``run.json`` with the bus and
 the namespace's pid, the frame log of everything on the bus) and waits; ``hil attach RUN --
 CMD`` then runs any command inside that namespace, on that bus::
 
@@ -52,7 +52,9 @@ def keep_bus(bus, out, force: bool, log_format: str = "log") -> int:
     plan = bus.select()
     if plan.needs_netns:
         click.echo(plan.message, err=True)
-        buses.reexec_in_netns()  # never returns
+        if not buses.enter_private_netns():   # in place; else (another thread runs) re-executed
+            buses.reexec_in_netns()  # never returns
+        plan = bus.select()   # inside it now
     if plan.single_process:
         raise UserInputError(f"--bus-only: {plan.describe()} connects the buses of one process "
                              "only; nodes started separately could not share it")

@@ -13,8 +13,9 @@ one expected in its slot).
   streamer with the JSON protocol reads (tell it to use the ``timestamp`` field as time).
   Loopback addresses only unless ``allow_remote``. On the udp_multicast fallback the launcher
   lives in a private network namespace, whose loopback is not the host's: the socket is opened
-  before the launcher re-executes itself there (:meth:`LiveStream.inherit`) and handed over as
-  a file descriptor, so the datagrams still reach a tool on the host's 127.0.0.1.
+  before the launcher moves into it (a socket stays in the namespace it was made in; if the
+  launcher has to re-execute itself there, :meth:`LiveStream.inherit` hands it over as a file
+  descriptor), so the datagrams still reach a tool on the host's 127.0.0.1.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 1. reads and checks every input (:func:`hil.run.nodes.validate_inputs`) and chooses the bus with
    :func:`hil.can.buses.select_bus` (socketcan vcan0 by default; else udp_multicast inside a
-   private network namespace, which the ``run`` command re-executes itself into; else a
+   private network namespace, which the ``run`` command moves itself into; else a
    single-process ``virtual`` bus, said loudly);
 2. creates the run folder ``runs/<timestamp>/`` with the configs used (``bench.toml``,
    ``controller.toml``, ``run.toml``, ``run.json`` with the arguments and the bus plan);
