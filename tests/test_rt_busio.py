@@ -216,3 +216,88 @@ def test_command_sender_falls_back_to_bus_send_elsewhere():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+_HOLD_CHILD = textwrap.dedent("""
+    import json, socket, time
+    import can
+    from hil.rt.busio import BatchNotifier
+    ch = "239.74.163.2"
+    tx = can.Bus(interface="udp_multicast", channel=ch, fd=False)
+    out = {}
+    for name, rcvbuf in (("big", 1 << 24), ("small", 1 << 16)):
+        rx = can.Bus(interface="udp_multicast", channel=ch, fd=False)
+        rx._multicast._socket.setsockopt(socket.SOL_SOCKET, 33, rcvbuf)  # SO_RCVBUFFORCE (root)
+        got = []
+        class Keep(can.Listener):
+            def on_message_received(self, msg):
+                got.append((msg.arbitration_id, bytes(msg.data), msg.timestamp))
+        notifier = BatchNotifier(rx, [Keep()])
+        time.sleep(0.05)
+        held = notifier.hold()
+        n = 400 if name == "big" else 1000
+        for k in range(n):
+            tx.send(can.Message(arbitration_id=0x100 + (k % 7), data=k.to_bytes(2, "big") * 4,
+                                is_extended_id=False))
+            if k % 25 == 24:   # bursts well under the small buffer; the notifier's intervals
+                time.sleep(0.02)
+        time.sleep(0.05)
+        before_release = len(got)
+        notifier.release()
+        time.sleep(0.1)
+        notifier.stop()
+        rx.shutdown()
+        out[name] = {"held": held, "before_release": before_release, "n": n,
+                     "got": [g[1][:2].hex() for g in got], "held_batches": notifier.held_batches,
+                     "ts_sorted": all(a[2] <= b[2] for a, b in zip(got, got[1:]))}
+    tx.shutdown()
+    print(json.dumps(out))
+""")
+
+
+def test_a_held_notifier_leaves_frames_queued_and_loses_none():
+    """hold(): nothing handed over while the queue is under half full (a big buffer), a batch as
+    soon as it is (a small one); every frame arrives once, in order, at the release."""
+    ok, why = netns_available()
+    if not ok:
+        pytest.skip(f"no private network namespace: {why}")
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    env.pop("HIL_NETNS", None)
+    proc = subprocess.run(netns_command([sys.executable, "-c", _HOLD_CHILD]),
+                          capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in ("big", "small"):
+        case = r[name]
+        assert case["held"] is True
+        assert case["got"] == [k.to_bytes(2, "big").hex() for k in range(case["n"])], name
+        assert case["ts_sorted"]
+    assert r["big"]["before_release"] == 0 and r["big"]["held_batches"] == 0
+    # 1000 datagrams of about 1 KiB kernel memory each fill half of the small buffer
+    # (128 KiB granted for 64 KiB asked) many times over.
+    assert r["small"]["held_batches"] >= 1 and r["small"]["before_release"] > 0
+
+
+def test_hold_does_nothing_where_the_queue_is_unknown():
+    bus = can.Bus(interface="virtual", channel="hold-test")
+    from hil.rt.busio import BatchNotifier
+
+    got = []
+
+    class Keep(can.Listener):
+        def on_message_received(self, msg):
+            got.append(msg)
+
+    notifier = BatchNotifier(bus, [Keep()])
+    try:
+        assert notifier.hold() is False
+        other = can.Bus(interface="virtual", channel="hold-test")
+        other.send(can.Message(arbitration_id=1, data=b"\x01", is_extended_id=False))
+        deadline = time.monotonic() + 2.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(got) == 1          # handed over at once: not held
+        other.shutdown()
+    finally:
+        notifier.stop()
+        bus.shutdown()

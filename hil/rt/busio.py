@@ -59,6 +59,8 @@ _SOL_SOCKET = 1
 _SCM_TIMESTAMPNS = 35
 _CMSG = struct.Struct("=Qiiqq")   # cmsghdr (len, level, type) + struct timespec (Linux, 64-bit)
 _CTL_BYTES = 64                   # >= CMSG_SPACE(sizeof(struct timespec)) = 32
+_SO_MEMINFO = 55                  # Linux 4.6+: u32[SK_MEMINFO_VARS]; [0] rmem_alloc, [1] rcvbuf
+_MEMINFO = struct.Struct("=9I")
 
 
 class _Iovec(ctypes.Structure):
@@ -110,6 +112,11 @@ class PythonCanReader:
     """
 
     kind = "python-can"
+
+    @staticmethod
+    def queue() -> None:
+        """The receive queue's fill is not known through python-can: None."""
+        return None
 
     def __init__(self, bus: can.BusABC):
         self._recv = bus.recv
@@ -186,6 +193,7 @@ class MmsgReader:
         from can.interfaces.udp_multicast.utils import unpack_message
 
         mc = bus._multicast
+        self._sock = mc._socket
         self._fd = mc._socket.fileno()
         self._size = size = int(mc.max_buffer)
         self._slots = slots
@@ -320,6 +328,16 @@ class MmsgReader:
                 if msg is not None:
                     return msg
 
+    def queue(self) -> tuple[int, int] | None:
+        """(bytes the socket's receive queue holds now, the buffer's size), from
+        ``SO_MEMINFO`` (kernel memory, datagram overhead included); None if unknown."""
+        try:
+            info = self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+        except OSError:
+            return None
+        rmem, rcvbuf = _MEMINFO.unpack(info)[:2]
+        return rmem, rcvbuf
+
     def wait(self, timeout_ns: int) -> bool:
         """Block until a frame is there (True) or ``timeout_ns`` passed (False; also EINTR)."""
         if timeout_ns < 0:
@@ -429,10 +447,20 @@ class BatchNotifier:
     waits on it. The frames keep their kernel receive timestamps; the socket's receive buffer
     must hold ``interval_s`` of frames (the run's frame logger has 64 MiB).
 
+    :meth:`hold` (a lockstep run, once both nodes are up): on a 2-core machine both lockstep
+    nodes keep a core busy, so every batch the listeners take stalls one of them; held, the
+    frames stay queued in the socket (kernel memory, nothing copied) and are handed over only
+    when the queue is half full (checked every ``interval_s``), at :meth:`release` or at
+    :meth:`stop`. Their kernel receive timestamps are kept either way. Where the queue's fill is
+    not known (not udp_multicast), :meth:`hold` does nothing.
+
     Args:
         bus: the listeners' own bus connection.
         listeners: ``can.Listener`` objects (``on_message_received``, ``on_error``, ``stop``).
         interval_s: sleep between batches (s).
+
+    Attributes:
+        held_batches: batches read because a held queue reached half its buffer.
     """
 
     def __init__(self, bus: can.BusABC, listeners, interval_s: float = 2e-3):
@@ -442,6 +470,8 @@ class BatchNotifier:
         self.listeners = list(listeners)
         self.interval_s = interval_s
         self.exception: BaseException | None = None
+        self.held_batches = 0
+        self._held = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="batch-notifier", daemon=True)
         self._thread.start()
@@ -450,12 +480,33 @@ class BatchNotifier:
         for listener in self.listeners:
             listener.on_message_received(msg)
 
+    def hold(self) -> bool:
+        """Leave frames queued until the socket's queue is half full (see above); True if the
+        queue's fill is known, so that it holds."""
+        self._held = self._reader.queue() is not None
+        return self._held
+
+    def release(self) -> None:
+        """Back to a batch every ``interval_s`` (the held frames go out with the next one)."""
+        self._held = False
+
+    def _due(self) -> bool:
+        """Whether this interval's batch is read (always, unless held and under half full)."""
+        if not self._held:
+            return True
+        fill = self._reader.queue()
+        if fill is None or 2 * fill[0] >= fill[1]:
+            self.held_batches += 1
+            return True
+        return False
+
     def _run(self) -> None:
         read, handle, interval = self._reader.read, self._handle, self.interval_s
         stopped = self._stop.is_set
         try:
             while not stopped():
-                read(handle, 0)
+                if self._due():
+                    read(handle, 0)
                 time.sleep(interval)
             read(handle, 0)   # what came until the stop
         except Exception as exc:  # noqa: BLE001 - handed to the listeners, as can.Notifier does

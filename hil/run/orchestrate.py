@@ -195,6 +195,11 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         _wait_heartbeats(hb, nodes, stop_requested, run_dir, settings.run.heartbeat_wait_s)
         echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
              f"{duration:g} s ({clock} clock)")
+        if clock == "lockstep":
+            # Both nodes keep a core busy: the logger's batches would stall one of them. Its
+            # frames wait in its socket's queue (64 MiB) and are written in bulk, with their
+            # receive timestamps (hil.rt.busio.BatchNotifier.hold).
+            record["frame_log_held"] = notifier.hold()
         if clock == "realtime":
             baseline = start_baseline(duration)
         limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
@@ -209,8 +214,10 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
             record["stopped_by_signal"] = True
     finally:
         nodes.stop()
+        notifier.release()
         _drain(hb)
         notifier.stop()  # also stops (flushes and closes) its listeners, the logger included
+        record["frame_log_held_batches"] = notifier.held_batches
         log_bus.shutdown()
     if log_format == "mf4":
         echo(f"writing {log_path.with_suffix('.mf4').name} (python-can's MF4Writer) from "
