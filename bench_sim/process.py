@@ -795,6 +795,7 @@ class BenchNode:
             "clock": self.clock.name,
             "late_ticks": self.late_ticks,
             "lockstep_stalls": self.stalls,
+            "lockstep_spin_backoffs": self._reader.spin_backoffs,
             "frames_sent": dict(self.sent),
             "valve_command_frames": self.command_guard.counts(),
             "controller_heartbeat_frames": self.heartbeat_guard.counts(),

@@ -44,6 +44,15 @@ _CHILD = textwrap.dedent("""
                 return msgs
             msgs.append(m)
 
+    # Seen here (2 runs in 30): the first frames after the sockets were made carried receive
+    # timestamps about 1 ms apart on two sockets, as when the kernel's deferred switch to
+    # stamping on arrival had not run yet and each socket stamped when it read. A first frame,
+    # read by both, after a pause, keeps that out of the comparison below.
+    time.sleep(0.1)
+    tx.send(can.Message(arbitration_id=0x7F0, data=b"warm-up", is_extended_id=False))
+    time.sleep(0.05)
+    reader.read(lambda m, now: None, 0); freader.read(lambda m, now: None, 0); drain_ref()
+
     # 1. an empty read, then 40 frames (more than the 16 slots) read by one read()
     out["empty"] = reader.read(handle, 7)
     enc, prs = codecs.encoder_position, codecs.chamber_pressures
@@ -301,3 +310,68 @@ def test_hold_does_nothing_where_the_queue_is_unknown():
     finally:
         notifier.stop()
         bus.shutdown()
+
+
+class _FakeClock:
+    """time.monotonic_ns for hil.rt.busio, advanced by the fake sched_yield."""
+
+    def __init__(self):
+        self.now = 10 ** 12
+
+    def monotonic_ns(self):
+        return self.now
+
+
+def _spinner_with(monkeypatch, yield_ns):
+    """A reader's busy wait on a fake clock: each sched_yield takes yield_ns() ns."""
+    import types
+
+    from hil.rt import busio
+
+    clock = _FakeClock()
+    monkeypatch.setattr(busio, "time", types.SimpleNamespace(monotonic_ns=clock.monotonic_ns))
+    yields = []
+
+    def fake_yield():
+        step = yield_ns(len(yields))
+        yields.append(step)
+        clock.now += step
+
+    monkeypatch.setattr(busio.os, "sched_yield", fake_yield)
+    return busio._Spinner(), clock, yields
+
+
+def test_spinning_goes_on_through_the_other_nodes_turns(monkeypatch):
+    """Yields of 10 us, and one of 1.6 ms (a burst elsewhere): spin to the end, no back-off."""
+    from hil.rt import busio
+
+    spinner, clock, yields = _spinner_with(
+        monkeypatch, lambda i: 1_600_000 if i == 3 else 10_000)
+    reads = []
+    assert spinner._spin(lambda: reads.append(1), 2_000_000, 10 ** 9) is None
+    assert spinner.spin_backoffs == 0
+    assert sum(yields) >= 2_000_000 and len(reads) == len(yields)
+    # a frame there on the 5th read is returned at once
+    n = []
+    assert spinner._spin(lambda: (n.append(1), "frame" if len(n) == 5 else None)[1],
+                         2_000_000, 10 ** 9) == "frame"
+    assert busio.YIELD_SLOW_NS < 4_000_000   # below the 4 ms a CPU hog's slice took here
+
+
+def test_two_slow_yields_back_off_to_blocking_for_a_second(monkeypatch):
+    """Each yield costs a 4 ms slice (a CPU-bound neighbour): the second one ends the spin, and
+    the waits of the next second do not spin at all; then spinning is tried again."""
+    from hil.rt import busio
+
+    spinner, clock, yields = _spinner_with(monkeypatch, lambda i: 4_000_000)
+    reads = []
+    read = lambda: reads.append(1)   # noqa: E731 - nothing ever arrives
+    assert spinner._spin(read, 20_000_000, 10 ** 9) is None
+    assert spinner.spin_backoffs == 1 and len(yields) == 2
+    before = len(reads)
+    clock.now += busio.SPIN_BACKOFF_NS - 10_000_000
+    assert spinner._spin(read, 20_000_000, 10 ** 9) is None
+    assert len(reads) == before            # backed off: not even one read, no yield
+    clock.now += 20_000_000                # the second is over
+    assert spinner._spin(read, 20_000_000, 10 ** 9) is None
+    assert len(reads) > before and spinner.spin_backoffs == 2

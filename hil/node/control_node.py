@@ -799,6 +799,7 @@ class ControlNode:
             "bench_heartbeats": self.bench_heartbeats,
             "bench_emergencies": self.bench_emergencies,
             "lockstep_stalls": self.stalls,
+            "lockstep_spin_backoffs": self._reader.spin_backoffs,
             "arming": self.arm_notes,
             "skipped_ticks": self.clock.missed,
             "commands_marked_late": self.commands_marked_late,

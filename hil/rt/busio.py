@@ -104,8 +104,57 @@ def _libc_functions():
 
 _RECVMMSG, _PPOLL = _libc_functions()
 
+#: A ``sched_yield`` that returns this much later (ns) handed the CPU to another runnable process
+#: for a whole time slice (a few ms): a CPU-bound process shares this CPU, and spinning would
+#: cost a slice per wait (beside two CPU-bound processes a lockstep step took 4.0 ms spinning,
+#: about 1 ms blocking). Shorter ones are the other lockstep node's turn (its cycle, 0.1-1 ms,
+#: when both share a CPU): spinning is right then.
+YIELD_SLOW_NS = 1_500_000
+#: Two such yields this close together (ns) mean a CPU-bound neighbour (one alone is a burst of
+#: some other process: the launcher's status poll, a kernel worker) ...
+SLOW_YIELDS_WINDOW_NS = 20_000_000
+#: ... and the waits then block (``ppoll``) for this long (ns) before spinning again.
+SPIN_BACKOFF_NS = 1_000_000_000
 
-class PythonCanReader:
+
+class _Spinner:
+    """The busy wait both readers share: ``read_one()`` in a loop with ``sched_yield`` between,
+    given up for :data:`SPIN_BACKOFF_NS` when yields show a CPU-bound neighbour (two slow ones
+    within :data:`SLOW_YIELDS_WINDOW_NS`).
+
+    Attributes:
+        spin_backoffs: how often spinning was given up that way.
+    """
+
+    spin_backoffs = 0
+    _spin_resume_ns = 0
+    _last_slow_ns = -SLOW_YIELDS_WINDOW_NS
+
+    def _spin(self, read_one, spin_ns: int, timeout_ns: int):
+        """A frame read within ``min(spin_ns, timeout_ns)``, or None (spun out, or backed off)."""
+        monotonic_ns = time.monotonic_ns
+        now = monotonic_ns()
+        if now < self._spin_resume_ns:
+            return None
+        spin_end = now + (spin_ns if spin_ns < timeout_ns else timeout_ns)
+        sched_yield = os.sched_yield
+        while True:
+            msg = read_one()
+            if msg is not None:
+                return msg
+            sched_yield()   # a runnable process on this CPU goes first
+            before, now = now, monotonic_ns()
+            if now - before > YIELD_SLOW_NS:
+                if now - self._last_slow_ns < SLOW_YIELDS_WINDOW_NS:
+                    self.spin_backoffs += 1
+                    self._spin_resume_ns = now + SPIN_BACKOFF_NS
+                    return None
+                self._last_slow_ns = now
+            if now >= spin_end:
+                return None
+
+
+class PythonCanReader(_Spinner):
     """``read``/``wait`` on ``bus.recv`` (any python-can interface).
 
     A frame that ends a :meth:`wait` is held and handed out first by the next :meth:`read`.
@@ -141,25 +190,18 @@ class PythonCanReader:
 
     def recv(self, timeout_ns: int, spin_ns: int = 0) -> can.Message | None:
         """The next frame, or None once ``timeout_ns`` passed (``bus.recv``; for up to
-        ``spin_ns`` first as ``bus.recv(0)`` in a loop, a busy wait)."""
+        ``spin_ns`` first as ``bus.recv(0)`` in a loop, a busy wait, as :class:`MmsgReader`)."""
         msg = self._held
         if msg is not None:
             self._held = None
             return msg
         if spin_ns > 0 and timeout_ns > 0:
-            monotonic_ns = time.monotonic_ns
-            start = monotonic_ns()
-            spin_end = start + (spin_ns if spin_ns < timeout_ns else timeout_ns)
+            start = time.monotonic_ns()
             recv = self._recv
-            while True:
-                msg = recv(0.0)
-                if msg is not None:
-                    return msg
-                os.sched_yield()
-                now = monotonic_ns()
-                if now >= spin_end:
-                    break
-            timeout_ns -= now - start
+            msg = self._spin(lambda: recv(0.0), spin_ns, timeout_ns)
+            if msg is not None:
+                return msg
+            timeout_ns -= time.monotonic_ns() - start
         return self._recv(timeout_ns * 1e-9 if timeout_ns > 0 else 0.0)
 
     def wait(self, timeout_ns: int) -> bool:
@@ -175,7 +217,7 @@ class PythonCanReader:
         return True
 
 
-class MmsgReader:
+class MmsgReader(_Spinner):
     """``read`` with one ``recvmmsg`` per call on python-can's udp_multicast (Linux).
 
     Args:
@@ -302,23 +344,20 @@ class MmsgReader:
         """The next frame, or None once ``timeout_ns`` passed: a non-blocking read first; then,
         for up to ``spin_ns``, non-blocking reads in a loop (a busy wait: no sleep, so no
         wake-up latency, which on a virtual machine's idle CPU is hundreds of microseconds;
-        ``sched_yield`` between reads, so that a process waiting for this CPU is not held up);
-        then ``ppoll`` and a read as long as time is left (a frame python-can would drop, or
-        EINTR, does not end the wait early)."""
+        ``sched_yield`` between reads, so that a process waiting for this CPU is not held up;
+        given up for a second when a yield shows the machine is loaded, since then each yield
+        costs another process's whole time slice: :class:`_Spinner`); then ``ppoll`` and a read
+        as long as time is left (a frame python-can would drop, or EINTR, does not end the wait
+        early)."""
         msg = self._recv_one()
         if msg is not None or timeout_ns <= 0:
             return msg
         monotonic_ns = time.monotonic_ns
         deadline = monotonic_ns() + timeout_ns
         if spin_ns > 0:
-            recv_one = self._recv_one
-            spin_end = monotonic_ns() + (spin_ns if spin_ns < timeout_ns else timeout_ns)
-            sched_yield = os.sched_yield
-            while monotonic_ns() < spin_end:
-                msg = recv_one()
-                if msg is not None:
-                    return msg
-                sched_yield()   # a runnable process on this CPU goes first
+            msg = self._spin(self._recv_one, spin_ns, timeout_ns)
+            if msg is not None:
+                return msg
         while True:
             remaining = deadline - monotonic_ns()
             if remaining <= 0:
