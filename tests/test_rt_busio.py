@@ -253,7 +253,9 @@ _HOLD_CHILD = textwrap.dedent("""
         time.sleep(0.05)
         before_release = len(got)
         notifier.release()
-        time.sleep(0.1)
+        deadline = time.monotonic() + 5.0     # the next batches hand the held frames over
+        while len(got) < n and time.monotonic() < deadline:
+            time.sleep(0.005)
         notifier.stop()
         rx.shutdown()
         out[name] = {"held": held, "before_release": before_release, "n": n,

@@ -8,8 +8,7 @@ API::
     plan = select_bus("pcan", "PCAN_USBBUS1", bitrate=1_000_000)   # the user's choice, no fallback
     print(plan.message)                      # one paragraph: what is used and why
     if plan.needs_netns:                     # udp_multicast fallback, not yet inside a namespace
-        if not enter_private_netns():        # in place (False: another thread runs) ...
-            reexec_in_netns()                # ... else the program restarts inside one
+        move_into_private_netns()            # in place, else the program restarts inside one
         plan = select_bus()                  # inside it now
     bus = open_bus(plan, can_filters=can_filters_for([0x020, 0x701]), receive_buffer_bytes=1 << 20)
 
@@ -65,8 +64,8 @@ __all__ = [
     "MULTICAST_GROUP", "VIRTUAL_CHANNEL", "TEST_AID_INTERFACES", "NETNS_ENV", "NETNS_SETUP",
     "select_bus", "open_bus", "can_filters_for", "raise_receive_buffer", "af_can_available",
     "link_info", "vcan_status", "netns_available", "netns_command", "in_private_netns",
-    "reexec_in_netns", "enter_private_netns", "valid_interfaces", "is_physical", "receive_socket",
-    "parse_bus_kwargs", "bus_kwargs_texts",
+    "reexec_in_netns", "enter_private_netns", "move_into_private_netns", "valid_interfaces",
+    "is_physical", "receive_socket", "parse_bus_kwargs", "bus_kwargs_texts",
 ]
 
 DEFAULT_INTERFACE = "socketcan"
@@ -319,6 +318,32 @@ def netns_command(argv: Sequence[str]) -> list[str]:
 _CLONE_NEWNET = 0x40000000
 
 
+def _check_netns_entry() -> None:
+    """Raise :class:`BusUnavailableError` unless a private namespace can be entered from here:
+    not inside one already (no nesting), and namespaces available."""
+    if os.environ.get(NETNS_ENV) == "1":
+        raise BusUnavailableError("already inside a private network namespace "
+                                  f"({NETNS_ENV}=1); refusing to nest another")
+    ok, reason = netns_available()
+    if not ok:
+        raise BusUnavailableError(f"cannot create a private network namespace: {reason}")
+
+
+def move_into_private_netns(before_reexec=None) -> None:
+    """Into a fresh private network namespace: in place (:func:`enter_private_netns`), else by
+    re-executing this program there (:func:`reexec_in_netns`, which never returns), after
+    calling ``before_reexec()`` (e.g. handing a socket over through the exec).
+
+    Raises:
+        BusUnavailableError: as :func:`enter_private_netns`.
+    """
+    if enter_private_netns():
+        return
+    if before_reexec is not None:
+        before_reexec()
+    reexec_in_netns()
+
+
 def enter_private_netns() -> bool:
     """Move this process into a fresh private network namespace in place (no re-execution).
 
@@ -337,12 +362,7 @@ def enter_private_netns() -> bool:
         BusUnavailableError: already inside one, namespaces are unavailable, or the setup failed
             (this process is then back in its own namespace).
     """
-    if os.environ.get(NETNS_ENV) == "1":
-        raise BusUnavailableError("already inside a private network namespace "
-                                  f"({NETNS_ENV}=1); refusing to nest another")
-    ok, reason = netns_available()
-    if not ok:
-        raise BusUnavailableError(f"cannot create a private network namespace: {reason}")
+    _check_netns_entry()
     import threading
 
     from hil.rt.libc import libc
@@ -377,12 +397,7 @@ def reexec_in_netns(argv: Sequence[str] | None = None) -> None:
     Raises:
         BusUnavailableError: already inside one (refuses to loop), or namespaces are unavailable.
     """
-    if os.environ.get(NETNS_ENV) == "1":
-        raise BusUnavailableError("already re-executed inside a private network namespace "
-                                  f"({NETNS_ENV}=1); refusing to nest another")
-    ok, reason = netns_available()
-    if not ok:
-        raise BusUnavailableError(f"cannot create a private network namespace: {reason}")
+    _check_netns_entry()
     if argv is None:
         argv = [sys.executable, *_original_argv()]
     sys.stdout.flush()

@@ -97,8 +97,7 @@ def command(only, list_cases, out, bus, markdown, write_doc, as_json, scheduler,
     if plan.needs_netns:
         # Rogue nodes run in this process: it must share the namespace with the runs.
         click.echo(plan.message, err=True)
-        if not buses.enter_private_netns():   # in place; else (another thread runs) re-executed
-            buses.reexec_in_netns()  # never returns
+        buses.move_into_private_netns()
         plan = bus.select()   # inside it now
     if plan.single_process:
         raise click.UsageError(f"{plan.describe()}: the matrix needs a bus shared between "

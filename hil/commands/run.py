@@ -209,10 +209,8 @@ def command(test, diff, duration, bus, clock, scenario, fault, out, force, log_f
     plan = bus.select()
     if plan.needs_netns:
         click.echo(plan.message, err=True)
-        if not buses.enter_private_netns():   # in place; else (another thread runs) re-executed
-            if live is not None:
-                live.inherit()  # the host's loopback, also from inside the namespace
-            buses.reexec_in_netns()  # never returns
+        # If it has to re-execute, the live socket (the host's loopback) goes along.
+        buses.move_into_private_netns(live.inherit if live is not None else None)
         plan = bus.select()   # inside it now
     echo = (lambda m: click.echo(m, err=True)) if as_json else click.echo
     try:

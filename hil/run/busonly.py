@@ -52,8 +52,7 @@ def keep_bus(bus, out, force: bool, log_format: str = "log") -> int:
     plan = bus.select()
     if plan.needs_netns:
         click.echo(plan.message, err=True)
-        if not buses.enter_private_netns():   # in place; else (another thread runs) re-executed
-            buses.reexec_in_netns()  # never returns
+        buses.move_into_private_netns()
         plan = bus.select()   # inside it now
     if plan.single_process:
         raise UserInputError(f"--bus-only: {plan.describe()} connects the buses of one process "
