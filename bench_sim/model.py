@@ -409,10 +409,14 @@ class Plant:
         self._rhs = _rhs_for(params)
         self.engine = plant_engine(engine)
         if self.engine == "numba":
-            self._advance, self._c = compiled_advance(), constants_array(params)
-            # the first call loads the machine code (~0.5 s): here, not in the first period
-            self._advance(self._c, 0.0, 0.0, params.tank_pressure, params.tank_pressure, 0.0,
-                          0.0, 0.0, 0.0, 0, 1e-4, params.tank_pressure, params.supply_pressure)
+            from hil.jit import signals_held
+
+            with signals_held():
+                self._advance, self._c = compiled_advance(), constants_array(params)
+                # the first call loads the machine code (~0.5 s): here, not in the first period
+                self._advance(self._c, 0.0, 0.0, params.tank_pressure, params.tank_pressure,
+                              0.0, 0.0, 0.0, 0.0, 0, 1e-4, params.tank_pressure,
+                              params.supply_pressure)
         else:
             self._advance, self._c = rk4_advance, self._rhs
         self.substeps = int(substeps) if substeps else choose_substeps(params)

@@ -23,11 +23,14 @@ loop in its Python form; ``HIL_JIT=on`` compiles where the cache is cold.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.metadata
 import importlib.util
 import os
+import signal
+import threading
 import types
 from pathlib import Path
 
@@ -75,6 +78,27 @@ def _numba():
         return numba, False
     numba.config.CACHE_DIR = str(folder)
     return numba, True
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM held back (blocked, still pending) while numba compiles or loads
+    machine code, and delivered as soon as it is done.
+
+    A Ctrl-C that landed inside numba's first call was seen lost (the run went on) or escaping
+    the command's handler (exit by the signal, not 130) about once in eight tries of `hil
+    simulate`; held, it becomes the usual KeyboardInterrupt right after the load (a few tenths
+    of a second later). Outside the main thread (where Python handles no signals) it does
+    nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def njit(fn=None, **options):

@@ -164,3 +164,22 @@ def test_lockstep_run_with_compiled_nodes_equals_the_python_nodes(tmp_path):
             if name != "wall_ns":          # the wall clock differs, nothing else may
                 nan_ok = off[name].dtype.kind == "f"
                 assert np.array_equal(off[name], on[name], equal_nan=nan_ok), name
+
+
+def test_a_ctrl_c_during_a_load_is_held_until_it_is_done():
+    """hil.jit.signals_held: SIGINT while numba loads is delivered right after, as the usual
+    KeyboardInterrupt, not inside numba's call (where it was seen lost or escaping)."""
+    import os
+    import signal
+
+    from hil.jit import signals_held
+
+    reached_end = False
+    with pytest.raises(KeyboardInterrupt):
+        with signals_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):      # bytecodes where Python would have raised it
+                pass
+            reached_end = True
+    assert reached_end
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())

@@ -151,9 +151,12 @@ class NominalModel:
         self.u_max = bench.rated_voltage
         self.engine = "python" if self.friction else nominal_engine(engine)
         if self.engine == "numba":
-            self._advance, self._m = compiled_nominal_advance(), nominal_constants(self)
-            # the first call loads the machine code (~0.5 s): here, not in the first cycle
-            self._advance(self._m, 0.0, 0.0, self.pT, self.pT, 0.0, 0.0, 1e-3, 1)
+            from hil.jit import signals_held
+
+            with signals_held():
+                self._advance, self._m = compiled_nominal_advance(), nominal_constants(self)
+                # the first call loads the machine code (~0.5 s): here, not in the first cycle
+                self._advance(self._m, 0.0, 0.0, self.pT, self.pT, 0.0, 0.0, 1e-3, 1)
         else:
             self._advance, self._m = nominal_advance, self
 
