@@ -82,23 +82,33 @@ def _numba():
 
 @contextlib.contextmanager
 def signals_held():
-    """SIGINT and SIGTERM held back (blocked, still pending) while numba compiles or loads
-    machine code, and delivered as soon as it is done.
+    """SIGINT and SIGTERM held back while numba compiles or loads machine code, and delivered
+    as soon as it is done.
 
     A Ctrl-C that landed inside numba's first call was seen lost (the run went on) or escaping
     the command's handler (exit by the signal, not 130) about once in eight tries of `hil
-    simulate`; held, it becomes the usual KeyboardInterrupt right after the load (a few tenths
-    of a second later). Outside the main thread (where Python handles no signals) it does
-    nothing.
+    simulate`; held, it becomes the usual KeyboardInterrupt (or the handler's action) right
+    after the load (a few tenths of a second later). Held by a Python handler that only notes
+    the signal, not by blocking it: a process-directed signal blocked in the main thread is
+    delivered through any other thread, and Python then runs the handler in the main thread all
+    the same. Outside the main thread (where Python handles no signals) it does nothing.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    pending: list[int] = []
+
+    def note(signum, _frame):
+        pending.append(signum)
+
+    saved = {sig: signal.signal(sig, note) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        for sig, handler in saved.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        for sig in dict.fromkeys(pending):
+            signal.raise_signal(sig)
 
 
 def njit(fn=None, **options):

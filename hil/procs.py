@@ -3,6 +3,7 @@ the test leak check) and the one installer of the stop signal handlers (``hil ru
 ``hil control``)."""
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -157,6 +158,21 @@ def install_stop_handlers(stop: threading.Event | None = None,
 
         signal.signal(signal.SIGUSR1, on_rearm)
     return stop
+
+
+@contextlib.contextmanager
+def stop_handlers(stop: threading.Event | None = None):
+    """:func:`install_stop_handlers` for the ``with`` block only: the SIGINT and SIGTERM
+    handlers there before are put back when it ends (a run called from Python, e.g. a notebook,
+    leaves Ctrl-C as it found it). Yields the stop event."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    event = install_stop_handlers(stop)
+    try:
+        yield event
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            for sig, handler in saved.items():
+                signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 #: Environment variable of a node process started by ``hil run``: the fd of a pipe on which the

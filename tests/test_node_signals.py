@@ -22,3 +22,15 @@ def test_sigterm_sets_stop_and_sigusr1_sets_rearm():
     finally:
         for sig, handler in saved.items():
             signal.signal(sig, handler)
+
+
+def test_stop_handlers_put_the_previous_handlers_back():
+    """A `hil run` called from Python (run_hil) must leave Ctrl-C as it found it."""
+    from hil.procs import stop_handlers
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with stop_handlers() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.wait(2.0)
+        assert signal.getsignal(signal.SIGINT) is not before[signal.SIGINT]
+    assert {s: signal.getsignal(s) for s in before} == before

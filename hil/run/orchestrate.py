@@ -39,9 +39,10 @@ import can
 
 from hil.errors import UserInputError
 from hil.paths import CONFIGS, child_process, runs_dir
-from hil.procs import install_stop_handlers
+from hil.procs import stop_handlers
 from hil.rt.busio import BatchNotifier
 from hil.run.baseline import start_baseline
+from hil.run.framelog import TimestampOrderedWriter
 from hil.run.nodes import BENCH_RECORD_MARGIN_S, in_process_nodes, validate_inputs
 from hil.run.settings import DEFAULT_RUN_CONFIG
 from hil.run.summary import summarize_run
@@ -175,60 +176,64 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     baseline = None
     nodes = Nodes()
     t_start = time.monotonic()
-    stop_requested = install_stop_handlers()
-    try:
-        if plan.single_process:
-            nodes.start_threads(*in_process_nodes(
-                plan, codecs, bench_params, controller, settings, clock, duration, run_dir,
-                scenarios, faults, recovery, firmware, profile, network))
-        else:
-            bench_args, control_args = _node_args(
-                plan, clock, run_dir, test=test, diff=diff, duration=duration,
-                scenarios=scenarios, faults=faults, rt=rt, recovery=recovery, firmware=firmware,
-                run_config=run_config, controller_config=controller_config,
-                bench_config=bench_config, bus_kwargs=bus_kwargs, seed=seed,
-                model_pairs=model_pairs, model_bench=model_bench)
-            if profile != "native":
-                for args in (bench_args, control_args):
-                    args.update(profile=profile, network=network)
-            nodes.start_processes(run_dir, bench_args, control_args)
-        _wait_heartbeats(hb, nodes, stop_requested, run_dir, settings.run.heartbeat_wait_s)
-        echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
-             f"{duration:g} s ({clock} clock)")
-        if clock == "lockstep":
-            # Both nodes keep a core busy: the logger's batches would stall one of them. Its
-            # frames wait in its socket's queue (64 MiB) and are written in bulk, with their
-            # receive timestamps (hil.rt.busio.BatchNotifier.hold).
-            record["frame_log_held"] = notifier.hold()
-        if clock == "realtime":
-            baseline = start_baseline(duration)
-        limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
-        problem = _wait_controller(nodes, limit, run_dir, scenario.criteria_start, echo,
-                                   stop_requested, live, status)
-        if problem:
-            record["problem"] = problem
-            # Let the survivor's own watchdog act (and be logged) before it is stopped.
-            time.sleep(0.3)
-        if stop_requested.is_set():
-            echo("stop requested (SIGINT/SIGTERM): stopping the controller, then the bench")
-            record["stopped_by_signal"] = True
-    finally:
-        nodes.stop()
-        notifier.release()
-        _drain(hb)
-        notifier.stop()  # also stops (flushes and closes) its listeners, the logger included
-        record["frame_log_held_batches"] = notifier.held_batches
-        log_bus.shutdown()
-    if log_format == "mf4":
-        echo(f"writing {log_path.with_suffix('.mf4').name} (python-can's MF4Writer) from "
-             f"{log_path.name}")
-        log_path = log_to_mf4(log_path, log_path.with_suffix(".mf4"))
-    summary = summarize_run(run_dir, record, scenario, controller, baseline, log_path, csv,
-                            nodes.procs)
-    verdict = _verdict(summary, limits, bool(record.get("stopped_by_signal")), report_only)
-    summary["verdict"] = verdict.to_json()
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    return RunResult(run_dir, summary, verdict)
+    # Restored when the run returns: a run called from Python (a notebook, a test) must not
+    # leave Ctrl-C setting a finished run's event.
+    with stop_handlers() as stop_requested:
+        try:
+            if plan.single_process:
+                nodes.start_threads(*in_process_nodes(
+                    plan, codecs, bench_params, controller, settings, clock, duration, run_dir,
+                    scenarios, faults, recovery, firmware, profile, network))
+            else:
+                bench_args, control_args = _node_args(
+                    plan, clock, run_dir, test=test, diff=diff, duration=duration,
+                    scenarios=scenarios, faults=faults, rt=rt, recovery=recovery, firmware=firmware,
+                    run_config=run_config, controller_config=controller_config,
+                    bench_config=bench_config, bus_kwargs=bus_kwargs, seed=seed,
+                    model_pairs=model_pairs, model_bench=model_bench)
+                if profile != "native":
+                    for args in (bench_args, control_args):
+                        args.update(profile=profile, network=network)
+                nodes.start_processes(run_dir, bench_args, control_args)
+            _wait_heartbeats(hb, nodes, stop_requested, run_dir, settings.run.heartbeat_wait_s)
+            echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
+                 f"{duration:g} s ({clock} clock)")
+            if clock == "lockstep":
+                # Both nodes keep a core busy: the logger's batches would stall one of them. Its
+                # frames wait in its socket's queue (64 MiB) and are written in bulk, with their
+                # receive timestamps (hil.rt.busio.BatchNotifier.hold).
+                record["frame_log_held"] = notifier.hold()
+            if clock == "realtime":
+                baseline = start_baseline(duration)
+            limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
+            problem = _wait_controller(nodes, limit, run_dir, scenario.criteria_start, echo,
+                                       stop_requested, live, status)
+            if problem:
+                record["problem"] = problem
+                # Let the survivor's own watchdog act (and be logged) before it is stopped.
+                time.sleep(0.3)
+            if stop_requested.is_set():
+                echo("stop requested (SIGINT/SIGTERM): stopping the controller, then the bench")
+                record["stopped_by_signal"] = True
+        finally:
+            nodes.stop()
+            notifier.release()
+            _drain(hb)
+            notifier.stop()  # also stops (flushes and closes) its listeners, the logger included
+            record["frame_log_held_batches"] = notifier.held_batches
+            record["frame_log_reordered"] = logger.reordered
+            record["frame_log_late"] = logger.late
+            log_bus.shutdown()
+        if log_format == "mf4":
+            echo(f"writing {log_path.with_suffix('.mf4').name} (python-can's MF4Writer) from "
+                 f"{log_path.name}")
+            log_path = log_to_mf4(log_path, log_path.with_suffix(".mf4"))
+        summary = summarize_run(run_dir, record, scenario, controller, baseline, log_path, csv,
+                                nodes.procs)
+        verdict = _verdict(summary, limits, bool(record.get("stopped_by_signal")), report_only)
+        summary["verdict"] = verdict.to_json()
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        return RunResult(run_dir, summary, verdict)
 
 
 def _verdict(summary: dict, limits, interrupted: bool, report_only: bool):
@@ -315,14 +320,15 @@ def _write_record(run_dir: Path, record: dict) -> None:
     (run_dir / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
 
 
-def _frame_logger(path: Path, plan):
-    """python-can's writer for ``path`` (by its suffix). A candump ``.log`` names the channel of
-    the run's bus (python-can's writer would write ``vcan0`` for a bus without channel names)."""
+def _frame_logger(path: Path, plan) -> TimestampOrderedWriter:
+    """python-can's writer for ``path`` (by its suffix), fed in receive-timestamp order
+    (:mod:`hil.run.framelog`). A candump ``.log`` names the channel of the run's bus
+    (python-can's writer would write ``vcan0`` for a bus without channel names)."""
     if path.suffix == ".log":
         label = str(plan.channel) if plan.interface == "socketcan" else \
             f"{plan.interface}:{plan.channel}".replace(" ", "_")
-        return can.Logger(str(path), channel=label)
-    return can.Logger(str(path))
+        return TimestampOrderedWriter(can.Logger(str(path), channel=label))
+    return TimestampOrderedWriter(can.Logger(str(path)))
 
 
 def _announce(plan, echo) -> None:
