@@ -579,6 +579,8 @@ class BenchNode:
         d_s = d_apply * 1e-9
         rest_s = (period_ns - d_apply) * 1e-9
         guard_ns = self._listen_guard_ns
+        presampled = False    # lockstep: the next step's raw sensor samples are in ``raw``
+        raw = (0.0, 0.0, 0.0, 0.0)
         try:
             while started and not stop.is_set():
                 k = self.step
@@ -608,10 +610,18 @@ class BenchNode:
                         self.fault_code = 0
                     bench_fault_active = code
                 # Sample the sensors at t_k and send; the alive counter is the step's (lost
-                # ticks show as lost frames), AppliedEcho the command acting at t_k.
-                y_meas = injector.position(sensors.encoder.sample(plant.y))
-                p1_meas, p2_meas = injector.pressures(sensors.pressure_1.sample(plant.p1),
-                                                      sensors.pressure_2.sample(plant.p2))
+                # ticks show as lost frames), AppliedEcho the command acting at t_k. Lockstep
+                # drew the raw samples already, while waiting for the last command.
+                if presampled:
+                    presampled = False
+                    y_raw, p1_raw, p2_raw, a_raw = raw
+                else:
+                    y_raw = sensors.encoder.sample(plant.y)
+                    p1_raw = sensors.pressure_1.sample(plant.p1)
+                    p2_raw = sensors.pressure_2.sample(plant.p2)
+                    a_raw = accel.sample(plant.a) if accel is not None else 0.0
+                y_meas = injector.position(y_raw)
+                p1_meas, p2_meas = injector.pressures(p1_raw, p2_raw)
                 counter = k & 0xFF
                 contact = plant.end_stop_contact != 0
                 applied = self.applied_echo
@@ -627,7 +637,7 @@ class BenchNode:
                     self._release_delayed(False)
                 self._send_frame("EncoderPosition", msg_enc)
                 if accel is not None:
-                    acc_codec.pack_into(msg_acc.data, accel.sample(plant.a), 0x01, counter)
+                    acc_codec.pack_into(msg_acc.data, a_raw, 0x01, counter)
                     self._send_frame("Accelerometer", msg_acc)
                 if self._pending:
                     markers = self._release_delayed(True)
@@ -639,10 +649,13 @@ class BenchNode:
                 plant_p1, plant_p2 = plant.p1, plant.p2
                 plant.external_force = load
                 if stepped:
-                    # Lockstep: integrate what does not depend on this step's command while
-                    # the controller computes it (the two processes overlap): the whole
-                    # period when the instant is the tick (D = T) or latched (D > T), else
-                    # up to t_k + D. The same arithmetic in the same order as below.
+                    # Lockstep: do what does not depend on this step's command while the
+                    # controller computes it (the two processes overlap): integrate the whole
+                    # period when the instant is the tick (D = T) or latched (D > T), else up
+                    # to t_k + D (the same arithmetic in the same order as below); write the
+                    # step's record but for the command's fields; then draw the next step's
+                    # raw sensor samples (each sensor its own noise stream: the same values as
+                    # drawn at the next step's start).
                     if at_tick:
                         plant.step(u)
                     else:
@@ -650,14 +663,26 @@ class BenchNode:
                         if latch:
                             self._apply(self._latched, t_ns + d_apply)
                             plant.step(self.u_active, rest_s)
+                    if at_tick or latch:   # (D < T: the command's instant is still to come)
+                        # (the command awaited below does not change these: it acts at t_k+1)
+                        flags = self._flags(contact)
+                        if rec is not None:
+                            i = k % self.records.capacity
+                            rec["valid"][i] = 0
+                            self._record_step(rec, i, k, t, wall, plant_y, plant_v, plant_a,
+                                              plant_p1, plant_p2, y_meas, p1_meas, p2_meas, u,
+                                              load, counter, applied, flags)
+                        raw = (sensors.encoder.sample(plant.y),
+                               sensors.pressure_1.sample(plant.p1),
+                               sensors.pressure_2.sample(plant.p2),
+                               accel.sample(plant.a) if accel is not None else 0.0)
+                        presampled = True
                     self._await_commands(markers)
                     if not at_tick and not latch:
                         self._apply(self._select(), t_ns + d_apply)
                         plant.step(self.u_active, rest_s)
-                flags = ((FLAG_WATCHDOG if self.watchdog_tripped else 0)
-                         | (FLAG_END_STOP if contact else 0)
-                         | (FLAG_FAULT_INJECTION if injector.active else 0)
-                         | (FLAG_LOCKSTEP if lockstep else 0))
+                if not presampled:
+                    flags = self._flags(contact)
                 self._heartbeat(flags)
                 if not stepped:
                     # Advance the physics over [t_k, t_k+1]: the acting command until the
@@ -672,29 +697,16 @@ class BenchNode:
                         plant.step(self.u_active, rest_s)
                 if rec is not None:
                     i = k % self.records.capacity
-                    rec["valid"][i] = 0
-                    rec["cycle"][i] = k
-                    rec["t"][i] = t
-                    rec["wall_ns"][i] = wall
-                    rec["y"][i] = plant_y
-                    rec["v"][i] = plant_v
-                    rec["a"][i] = plant_a
-                    rec["p1"][i] = plant_p1
-                    rec["p2"][i] = plant_p2
-                    rec["y_meas"][i] = y_meas
-                    rec["p1_meas"][i] = p1_meas
-                    rec["p2_meas"][i] = p2_meas
-                    rec["u"][i] = u
+                    if not presampled:   # not written before the command came
+                        rec["valid"][i] = 0
+                        self._record_step(rec, i, k, t, wall, plant_y, plant_v, plant_a,
+                                          plant_p1, plant_p2, y_meas, p1_meas, p2_meas, u,
+                                          load, counter, applied, flags)
+                    # the command's fields (lockstep: the one just awaited)
                     rec["u_cmd"][i] = self.u_cmd
-                    rec["load_n"][i] = load
-                    rec["encoder_counter"][i] = counter
                     rec["command_echo"][i] = self.command_echo
-                    rec["applied_echo"][i] = applied
-                    rec["act_delay_us"][i] = self._act_delay_us
                     rec["arrival_us"][i] = self._arrival_us if lockstep else -1
                     rec["late"][i] = self._late_step if self._late_step < 255 else 255
-                    rec["flags"][i] = flags
-                    rec["state"][i] = int(self.state)
                     rec["valid"][i] = 1
                 if not lockstep:
                     # Commands of this period, read as they come, until just before the tick
@@ -738,6 +750,38 @@ class BenchNode:
         if opts.summary_path is not None:
             Path(opts.summary_path).write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _flags(self, contact: bool) -> int:
+        """The heartbeat's and the record's ``Flags`` now (``contact``: at an end stop)."""
+        return ((FLAG_WATCHDOG if self.watchdog_tripped else 0)
+                | (FLAG_END_STOP if contact else 0)
+                | (FLAG_FAULT_INJECTION if self.injector.active else 0)
+                | (FLAG_LOCKSTEP if self.lockstep else 0))
+
+    def _record_step(self, rec, i, k, t, wall, y, v, a, p1, p2, y_meas, p1_meas, p2_meas, u,
+                     load, counter, applied, flags) -> None:
+        """Step ``k``'s record in slot ``i``, but for the fields of the command received in it
+        (``u_cmd``, ``command_echo``, ``arrival_us``, ``late``) and ``valid``, which the loop
+        writes once that command is in. Truth at t_k (m, m/s, m/s^2, Pa), the sensors' values
+        as sent, the acting command ``u`` (V), the load (N)."""
+        rec["cycle"][i] = k
+        rec["t"][i] = t
+        rec["wall_ns"][i] = wall
+        rec["y"][i] = y
+        rec["v"][i] = v
+        rec["a"][i] = a
+        rec["p1"][i] = p1
+        rec["p2"][i] = p2
+        rec["y_meas"][i] = y_meas
+        rec["p1_meas"][i] = p1_meas
+        rec["p2_meas"][i] = p2_meas
+        rec["u"][i] = u
+        rec["load_n"][i] = load
+        rec["encoder_counter"][i] = counter
+        rec["applied_echo"][i] = applied
+        rec["act_delay_us"][i] = self._act_delay_us
+        rec["flags"][i] = flags
+        rec["state"][i] = int(self.state)
 
     def _actuation_timing(self) -> dict | None:
         """Sample-to-actuation delays (us) of the commands that acted, and (realtime) the
