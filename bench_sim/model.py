@@ -235,11 +235,29 @@ def compiled_advance():
 def plant_engine(requested: str = "auto") -> str:
     """The engine a :class:`Plant` runs: "numba" or "python", for ``requested`` "auto"
     (offline work: numba when its machine code is already in the cache; compiling takes
-    seconds), "node" (a 1 ms process: numba only with ``HIL_JIT=on``), "numba" or "python"
-    (:func:`hil.jit.choose_engine`; ``hil jit`` fills the cache)."""
+    seconds), "lockstep" (a lockstep bench: the same), "node" (a realtime 1 ms process: numba
+    only with ``HIL_JIT=on``), "numba" or "python" (:func:`hil.jit.choose_engine`; ``hil jit``
+    fills the cache)."""
     from hil import jit
 
     return jit.choose_engine(requested, "_advance_first")
+
+
+#: A lockstep bench of at least this many simulated seconds (or without end) asks for the
+#: compiled plant ("lockstep": where cached). Measured on 2 cores (docs/hil.md, "Compiled
+#: loops"): 2.17x -> 2.52x real time once running, 0.55 s more start-up (numba's import and
+#: cache load), which a run repays from about 9 s on; shorter runs (tests, fault matrix cases)
+#: keep the Python plant.
+LOCKSTEP_COMPILED_MIN_S = 10.0
+
+
+def bench_plant_request(lockstep: bool, duration_s: float | None) -> str:
+    """The engine a bench node asks :class:`Plant` for: "lockstep" for a lockstep run of at
+    least :data:`LOCKSTEP_COMPILED_MIN_S` s (``duration_s`` None: until stopped), else "node"
+    (:func:`hil.jit.choose_engine`)."""
+    if lockstep and (duration_s is None or duration_s >= LOCKSTEP_COMPILED_MIN_S):
+        return "lockstep"
+    return "node"
 
 
 class ModelConstants:

@@ -51,7 +51,7 @@ import can
 import numpy as np
 
 from bench_sim.faults import FaultInjector, Scenario, corrupt_in_place
-from bench_sim.model import Plant
+from bench_sim.model import Plant, bench_plant_request
 from bench_sim.params import BenchParams
 from bench_sim.sensors import sensors_from_params
 from hil.can.e2e import seal
@@ -108,6 +108,9 @@ class BenchOptions:
         valve_timeout_s: valve-command watchdog (s).
         heartbeat_period_s: heartbeat period (s).
         duration_s: stop after this much bench time (s); None = until stopped.
+        run_duration_s: the length (s) of the run this bench serves when it is stopped from
+            outside (``hil run``); None: ``duration_s``. A lockstep bench of 10 s or more takes
+            the compiled plant where cached (:func:`bench_sim.model.bench_plant_request`).
         lockstep_timeout_s: in lockstep, how long to wait (wall time) for a command before
             advancing anyway (counted as a stall).
         lockstep_start_timeout_s: in lockstep, how long to wait for the controller's heartbeat.
@@ -128,6 +131,7 @@ class BenchOptions:
     valve_timeout_s: float = 5e-3
     heartbeat_period_s: float = 0.1
     duration_s: float | None = None
+    run_duration_s: float | None = None
     lockstep_timeout_s: float = 2.0
     lockstep_start_timeout_s: float = 30.0
     lockstep_spin_s: float = LOCKSTEP_SPIN_S
@@ -136,6 +140,11 @@ class BenchOptions:
     record_path: Path | None = None
     summary_path: Path | None = None
     capacity: int | None = None
+
+
+def run_length(options) -> float | None:
+    """The run's length (s) a bench's options say (None: until stopped)."""
+    return options.run_duration_s if options.run_duration_s is not None else options.duration_s
 
 
 class BenchNode:
@@ -164,7 +173,9 @@ class BenchNode:
             raise ValueError(f"clock period {clock.period_s} s differs from the plant period "
                              f"{self.period} s (the bench file's [integration] period)")
         self.lockstep = clock.simulated
-        self.plant = Plant(params, x0, engine="node")   # compiled with HIL_JIT=on (hil.jit)
+        # Compiled where cached in long lockstep runs, with HIL_JIT=on (hil.jit.choose_engine)
+        self.plant = Plant(params, x0,
+                           engine=bench_plant_request(clock.simulated, run_length(self.options)))
         self.sensors = sensors_from_params(params)
         self.injector = FaultInjector(scenario, self.period)
         # Lockstep: the guards measure silence in bench steps (the lockstep clock follows them),

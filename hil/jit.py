@@ -166,27 +166,32 @@ def cached(name: str) -> bool:
 def choose_engine(requested: str, name: str) -> str:
     """The engine ("numba" or "python") a loop whose compiled function is ``name`` runs.
 
-    ``requested``: "python"; "numba" (compiles if it must); "auto" (offline work: `hil
-    simulate`, sweeps) or "node" (the 1 ms bench and controller processes), which ``$HIL_JIT``
-    decides: "off" python, "on" numba, "auto" (default) numba where cached for offline work and
-    python in the nodes. The nodes gain little from it (a lockstep step is mostly the bus round
-    trip and the nodes' Python around the law: 366 against 391 us p50, measured) and would pay
-    numba's import and cache load, about 3.5 s of start-up per run (docs/hil.md).
+    ``requested``: "python"; "numba" (compiles if it must); or one that ``$HIL_JIT`` decides
+    ("off": python, "on": numba, "auto", the default, as follows): "auto" (offline work: `hil
+    simulate`, sweeps) and "lockstep" (the bench of a lockstep run of 10 s or more:
+    :func:`bench_sim.model.bench_plant_request`) numba where cached, "node" (the realtime bench
+    and controller, the lockstep controller, short lockstep benches) python. A lockstep bench
+    integrates the plant while the controller computes, and in Python (~140 us a period here)
+    that is the longer of the two: compiled, lockstep ran 2.17x -> 2.52x real time for 0.55 s
+    more start-up (numba's import and cache load; docs/hil.md, "Compiled loops"). The realtime
+    nodes have the whole period and would only pay the start-up; the controller's compiled
+    predictor gained another 10% for 1.8 s more.
 
     Raises:
         ValueError: an unknown value (naming ``HIL_JIT`` if it came from there), or numba asked
         for and not installed.
     """
-    if requested not in ("auto", "node", "numba", "python"):
-        raise ValueError(f"engine must be auto, node, numba or python, got {requested!r}")
-    if requested in ("auto", "node"):
+    if requested not in ("auto", "lockstep", "node", "numba", "python"):
+        raise ValueError(f"engine must be auto, lockstep, node, numba or python, got "
+                         f"{requested!r}")
+    if requested in ("auto", "lockstep", "node"):
         policy = os.environ.get("HIL_JIT", "auto").strip().lower() or "auto"
         if policy not in ("auto", "on", "off"):
             raise ValueError(f"HIL_JIT={policy!r}: expected auto, on or off")
         if policy == "off" or not available():
             return "python"
         if policy == "auto":
-            return "numba" if requested == "auto" and cached(name) else "python"
+            return "numba" if requested != "node" and cached(name) else "python"
         requested = "numba"
     if not available():
         raise ValueError("engine numba: numba is not installed")

@@ -91,14 +91,33 @@ def test_engine_choice_follows_hil_jit(monkeypatch):
     assert plant_engine("numba") == "numba"          # asked for explicitly
     monkeypatch.setenv("HIL_JIT", "auto")
     assert plant_engine("node") == "python" and nominal_engine("node") == "python"
+    # a lockstep bench takes the compiled plant where it is cached, as offline work does
+    monkeypatch.setattr(jit, "cached", lambda name: True)
+    assert plant_engine("lockstep") == "numba" and plant_engine("auto") == "numba"
+    assert plant_engine("node") == "python"
+    monkeypatch.setattr(jit, "cached", lambda name: False)
+    assert plant_engine("lockstep") == "python" and plant_engine("auto") == "python"
+    monkeypatch.setenv("HIL_JIT", "off")
+    monkeypatch.setattr(jit, "cached", lambda name: True)
+    assert plant_engine("lockstep") == "python"
     monkeypatch.setenv("HIL_JIT", "on")
     assert plant_engine("auto") == "numba" and plant_engine("node") == "numba"
-    assert nominal_engine("node") == "numba"
+    assert nominal_engine("node") == "numba" and plant_engine("lockstep") == "numba"
     monkeypatch.setenv("HIL_JIT", "fast")
     with pytest.raises(ValueError, match="HIL_JIT='fast'"):
         plant_engine("auto")
-    with pytest.raises(ValueError, match="auto, node, numba or python"):
+    with pytest.raises(ValueError, match="auto, lockstep, node, numba or python"):
         Plant(BENCH, engine="gpu")
+
+
+def test_a_bench_asks_for_the_compiled_plant_only_in_long_lockstep_runs():
+    from bench_sim.model import LOCKSTEP_COMPILED_MIN_S, bench_plant_request
+
+    assert bench_plant_request(True, None) == "lockstep"          # until stopped
+    assert bench_plant_request(True, LOCKSTEP_COMPILED_MIN_S) == "lockstep"
+    assert bench_plant_request(True, LOCKSTEP_COMPILED_MIN_S - 0.001) == "node"
+    assert bench_plant_request(False, None) == "node"             # realtime: HIL_JIT=on only
+    assert bench_plant_request(False, 3600.0) == "node"
 
 
 @pytest.mark.slow

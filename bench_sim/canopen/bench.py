@@ -58,7 +58,8 @@ import numpy as np
 
 from bench_sim.canopen.profiles import EncoderDevice, PressureDevice, ValveDevice
 from bench_sim.faults import CANOPEN_FRAMES, FaultInjector, Scenario
-from bench_sim.model import Plant
+from bench_sim.model import Plant, bench_plant_request
+from bench_sim.process import run_length
 from bench_sim.params import BenchParams
 from bench_sim.process import BENCH_RECORD, FLAG_END_STOP, FLAG_FAULT_INJECTION, FLAG_LOCKSTEP, \
     FLAG_WATCHDOG
@@ -99,6 +100,9 @@ class CanopenBenchOptions:
 
     Attributes:
         duration_s: stop after this much bench time (s); None = until stopped.
+        run_duration_s: the length (s) of the run this bench serves when it is stopped from
+            outside (``hil run``); None: ``duration_s``. A lockstep bench of 10 s or more takes
+            the compiled plant where cached (:func:`bench_sim.model.bench_plant_request`).
         lockstep_timeout_s: lockstep: wall time without SYNC (after the first) before a stall
             step, and the wait for an event-driven RPDO.
         heartbeat_wait_s: lockstep: heartbeat interval while bench time stands still (wall, s).
@@ -107,6 +111,7 @@ class CanopenBenchOptions:
     """
 
     duration_s: float | None = None
+    run_duration_s: float | None = None
     lockstep_timeout_s: float = 2.0
     heartbeat_wait_s: float = 0.1
     record_path: Path | None = None
@@ -161,7 +166,9 @@ class CanopenBenchNode:
         self.syncs_hidden = 0           # SYNCs on the wire the fault injection kept from devices
         self.sdo_aborts_sent: list[dict] = []
         self._sync_hidden = False
-        self.plant = Plant(params, x0, engine="node")   # compiled with HIL_JIT=on (hil.jit)
+        # Compiled where cached in long lockstep runs, with HIL_JIT=on (hil.jit.choose_engine)
+        self.plant = Plant(params, x0,
+                           engine=bench_plant_request(clock.simulated, run_length(self.options)))
         self.sensors = sensors_from_params(params)
         self.sent: dict[str, int] = {}
         self._delayed: deque = deque()          # (due step, frame name, can.Message copy)

@@ -16,7 +16,8 @@ PROFILES = ("native", "canopen")
 
 def canopen_bench_node(bus, params, clock_name: str, scenario=None, *, duration_s=None,
                        record_path: Path | None = None, summary_path: Path | None = None,
-                       capacity: int | None = None, network_path: Path | None = None):
+                       capacity: int | None = None, network_path: Path | None = None,
+                       run_duration_s: float | None = None):
     """The bench as CANopen devices (:class:`bench_sim.canopen.bench.CanopenBenchNode`).
 
     Raises:
@@ -31,7 +32,7 @@ def canopen_bench_node(bus, params, clock_name: str, scenario=None, *, duration_
                        **({"spin_s": 0.0} if clock_name == "realtime" else {}))
     return CanopenBenchNode(bus, net, params, clock, scenario, CanopenBenchOptions(
         duration_s=duration_s, record_path=record_path, summary_path=summary_path,
-        capacity=capacity))
+        capacity=capacity, run_duration_s=run_duration_s))
 
 
 def canopen_control_node(native, rated_voltage_v: float, network_path: Path | None = None,

@@ -36,9 +36,12 @@ from hil.commands.options import bus_options, config_options, profile_options
 @click.option("--cpu", type=click.IntRange(min=0), default=None,
               help="With --rt: pin the process to this CPU.")
 @profile_options
+@click.option("--run-duration", type=float, default=None, hidden=True,
+              help="(hil run) the run's length [s] when the launcher stops the bench: a "
+                   "lockstep bench of 10 s or more takes the compiled plant where cached.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(bus, clock, duration, scenario, fault, bench_config, run_config, seed, valve_timeout,
-            record, summary, record_seconds, rt, cpu, profile, network, as_json):
+            record, summary, record_seconds, rt, cpu, profile, network, run_duration, as_json):
     """Run the simulated bench (cylinder, servovalve, sensors) on a CAN bus.
 
     Every period it sends EncoderPosition and ChamberPressures frames, applies the newest valid
@@ -93,12 +96,12 @@ def command(bus, clock, duration, scenario, fault, bench_config, run_config, see
         node = canopen_bench_node(can_bus, params, clock, scen, duration_s=duration,
                                   record_path=record, summary_path=summary,
                                   capacity=int(record_seconds / params.period) + 16,
-                                  network_path=network)
+                                  network_path=network, run_duration_s=run_duration)
     else:
         node = bench_node_from_settings(can_bus, codecs, params, settings, clock, scen,
                                         record_path=record, summary_path=summary,
                                         record_seconds=record_seconds, duration=duration,
-                                        valve_timeout=valve_timeout)
+                                        valve_timeout=valve_timeout, run_duration=run_duration)
     node.realtime_granted = granted
     install_stop_handlers(node.stop_event)
     signal_imported()

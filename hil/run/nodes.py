@@ -161,7 +161,8 @@ def control_node_from_settings(bus, codecs, controller, settings, clock_name, pe
 
 def bench_node_from_settings(bus, codecs, bench_params, settings, clock_name, scenario, *,
                              record_path=None, summary_path=None, record_seconds: float = 600.0,
-                             duration: float | None = None, valve_timeout: float | None = None):
+                             duration: float | None = None, valve_timeout: float | None = None,
+                             run_duration: float | None = None):
     """A :class:`BenchNode` configured from run.toml settings (used by run and bench).
 
     Args:
@@ -175,6 +176,8 @@ def bench_node_from_settings(bus, codecs, bench_params, settings, clock_name, sc
         record_seconds: length of the record ring (s of bench time).
         duration: stop after this much bench time (s); None: until stopped.
         valve_timeout: valve-command watchdog (s) overriding run.toml's (None or 0: the file's).
+        run_duration: the run's length (s) when the bench is stopped from outside
+            (:attr:`bench_sim.process.BenchOptions.run_duration_s`).
     """
     from bench_sim.process import BenchNode, BenchOptions
     from hil.rt.clocks import make_clock
@@ -183,6 +186,7 @@ def bench_node_from_settings(bus, codecs, bench_params, settings, clock_name, sc
     period = bench_params.period
     opts = BenchOptions(valve_timeout_s=valve_timeout or bench.valve_timeout_s,
                         heartbeat_period_s=bench.heartbeat_period_s, duration_s=duration,
+                        run_duration_s=run_duration,
                         actuation_delay_s=bench.actuation_delay_s,
                         record_path=record_path, summary_path=summary_path,
                         capacity=int(record_seconds / period) + 16)
@@ -275,12 +279,12 @@ def in_process_nodes(plan, codecs, bench_params, controller, settings, clock_nam
                                    record_path=run_dir / "bench.npy",
                                    summary_path=run_dir / "bench.json",
                                    capacity=int(record_seconds / bench_params.period) + 16,
-                                   network_path=network)
+                                   network_path=network, run_duration_s=duration)
     else:
         bench = bench_node_from_settings(bus_b, codecs, bench_params, settings, clock_name, scen,
                                          record_path=run_dir / "bench.npy",
                                          summary_path=run_dir / "bench.json",
-                                         record_seconds=record_seconds)
+                                         record_seconds=record_seconds, run_duration=duration)
     node = control_node_from_settings(bus_c, codecs, controller, settings, clock_name,
                                       bench_params.period, duration, run_dir / "jitter.npy",
                                       run_dir / "control.npy", run_dir / "control.json", recovery,

@@ -373,7 +373,7 @@ def _node_args(plan, clock, run_dir: Path, *, test, diff, duration, scenarios, f
     bench_args = dict(common, record=run_dir / "bench.npy", summary=run_dir / "bench.json",
                       scenario=list(scenarios), fault=list(faults), bench_config=bench_config,
                       run_config=run_config, rt=rt, seed=seed,
-                      record_seconds=duration + BENCH_RECORD_MARGIN_S,
+                      record_seconds=duration + BENCH_RECORD_MARGIN_S, run_duration=duration,
                       cpu=0 if two_cpus else None)
     control_args = dict(common, test=test, diff=diff, duration=duration,
                         jitter=run_dir / "jitter.npy", signals=run_dir / "control.npy",
