@@ -244,11 +244,11 @@ def plant_engine(requested: str = "auto") -> str:
 
 
 #: A lockstep bench of at least this many simulated seconds (or without end) asks for the
-#: compiled plant ("lockstep": where cached). Measured on 2 cores (docs/hil.md, "Compiled
-#: loops"): 2.17x -> 2.52x real time once running, 0.55 s more start-up (numba's import and
-#: cache load), which a run repays from about 9 s on; shorter runs (tests, fault matrix cases)
-#: keep the Python plant.
-LOCKSTEP_COMPILED_MIN_S = 10.0
+#: compiled plant ("lockstep": where cached). Measured on 2 cores, 10 s of test 1 interleaved
+#: (docs/hil.md, "Compiled loops"): 2.55x -> 3.15x real time once running for 0.95 s more
+#: start-up (numba's import and cache load), repaid from about 13 s on (9 s in another
+#: series); shorter runs (tests, fault matrix cases) keep the Python plant.
+LOCKSTEP_COMPILED_MIN_S = 15.0
 
 
 def bench_plant_request(lockstep: bool, duration_s: float | None) -> str:

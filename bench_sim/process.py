@@ -109,7 +109,7 @@ class BenchOptions:
         heartbeat_period_s: heartbeat period (s).
         duration_s: stop after this much bench time (s); None = until stopped.
         run_duration_s: the length (s) of the run this bench serves when it is stopped from
-            outside (``hil run``); None: ``duration_s``. A lockstep bench of 10 s or more takes
+            outside (``hil run``); None: ``duration_s``. A lockstep bench of 15 s or more takes
             the compiled plant where cached (:func:`bench_sim.model.bench_plant_request`).
         lockstep_timeout_s: in lockstep, how long to wait (wall time) for a command before
             advancing anyway (counted as a stall).

@@ -16,7 +16,9 @@ process: ``mil_realtime_factor``; ``lockstep_over_mil`` is the ratio (the lockst
 same plant and controller plus the bus, in two processes that overlap). The same for the
 CANopen profile (``--profile canopen``) once per round. And, in the same rounds, the native run
 with ``HIL_JIT=on`` (the bench's plant and the predictor's model compiled: :mod:`hil.jit`;
-the default runs them in Python in the nodes) and MIL with ``HIL_JIT=off`` (Python; the default
+by default a lockstep bench of 15 s or more takes the compiled plant where cached, shorter ones
+and the controller Python: so the full run's 20 s shows the compiled bench, ``--quick``'s 3 s
+the Python one; ``plant_engine`` says which) and MIL with ``HIL_JIT=off`` (Python; the default
 takes the compiled loops from the cache): ``native_jit_on``, ``mil_python_realtime_factor``.
 ``floor``: two processes exchanging a lockstep step's frames and computing nothing
 (:mod:`benchmarks.lockstep_floor`): the round trip no lockstep step can beat on this bus. The machine's load average is recorded:
@@ -174,7 +176,7 @@ def _split_median(rows: list) -> dict | None:
 
 
 def run(quick: bool = False) -> dict:
-    seconds, rounds = (3.0, 1) if quick else (10.0, 2)
+    seconds, rounds = (3.0, 1) if quick else (20.0, 2)
     out: dict = {"scenario": "test 1, n2od", "seconds": seconds, "rounds": rounds,
                  "bus": "udp_multicast (private netns when there is no vcan0): not CAN timing",
                  "baseline": "MIL closed loop of the same scenario (hil simulate's "

@@ -168,11 +168,11 @@ def choose_engine(requested: str, name: str) -> str:
 
     ``requested``: "python"; "numba" (compiles if it must); or one that ``$HIL_JIT`` decides
     ("off": python, "on": numba, "auto", the default, as follows): "auto" (offline work: `hil
-    simulate`, sweeps) and "lockstep" (the bench of a lockstep run of 10 s or more:
+    simulate`, sweeps) and "lockstep" (the bench of a lockstep run of 15 s or more:
     :func:`bench_sim.model.bench_plant_request`) numba where cached, "node" (the realtime bench
     and controller, the lockstep controller, short lockstep benches) python. A lockstep bench
     integrates the plant while the controller computes, and in Python (~140 us a period here)
-    that is the longer of the two: compiled, lockstep ran 2.17x -> 2.52x real time for 0.55 s
+    that is the longer of the two: compiled, lockstep ran 2.55x -> 3.15x real time for 0.95 s
     more start-up (numba's import and cache load; docs/hil.md, "Compiled loops"). The realtime
     nodes have the whole period and would only pay the start-up; the controller's compiled
     predictor gained another 10% for 1.8 s more.

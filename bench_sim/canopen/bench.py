@@ -101,7 +101,7 @@ class CanopenBenchOptions:
     Attributes:
         duration_s: stop after this much bench time (s); None = until stopped.
         run_duration_s: the length (s) of the run this bench serves when it is stopped from
-            outside (``hil run``); None: ``duration_s``. A lockstep bench of 10 s or more takes
+            outside (``hil run``); None: ``duration_s``. A lockstep bench of 15 s or more takes
             the compiled plant where cached (:func:`bench_sim.model.bench_plant_request`).
         lockstep_timeout_s: lockstep: wall time without SYNC (after the first) before a stall
             step, and the wait for an event-driven RPDO.

@@ -38,7 +38,7 @@ from hil.commands.options import bus_options, config_options, profile_options
 @profile_options
 @click.option("--run-duration", type=float, default=None, hidden=True,
               help="(hil run) the run's length [s] when the launcher stops the bench: a "
-                   "lockstep bench of 10 s or more takes the compiled plant where cached.")
+                   "lockstep bench of 15 s or more takes the compiled plant where cached.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def command(bus, clock, duration, scenario, fault, bench_config, run_config, seed, valve_timeout,
             record, summary, record_seconds, rt, cpu, profile, network, run_duration, as_json):
