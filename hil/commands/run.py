@@ -116,9 +116,10 @@ def timing_lines(t: dict | None, bench_interval: dict | None, base: dict | None,
               show_default=True, help="lockstep: simulated time paced by the bus, not by a "
               "clock: the bench advances one period per valve command (one bench -> "
               "controller -> bench round trip per step), deterministic (bit-identical records "
-              "run to run), as fast as the two processes go: about 2x real time on 2 idle "
-              "cores, 3x with HIL_JIT=on (the compiled model loops, 2 s more start-up), "
-              "below 1x beside CPU-bound processes (python -m benchmarks lockstep; "
+              "run to run), as fast as the two processes go: on 2 idle cores about 3x real "
+              "time for runs of 15 s or more (the bench's compiled plant, 1 s more start-up), "
+              "2-2.5x for shorter ones, 3.7x with HIL_JIT=on (the controller's loops too); "
+              "beside two CPU-bound processes about 1.5x (python -m benchmarks lockstep; "
               "docs/hil.md). The frame log is written in bulk during a lockstep run.")
 @click.option("--scenario", multiple=True, help="Fault scenario for the bench (repeatable).")
 @click.option("--fault", multiple=True, help="One fault for the bench (repeatable), e.g. "
