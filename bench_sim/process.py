@@ -35,8 +35,11 @@ Lockstep (see ``docs/hil.md``): the bench first waits for a controller heartbeat
 step k sends the sensor frames of x(t_k) (ChamberPressures-ID frames last: the controller's
 trigger), waits for one valve-command frame per ChamberPressures frame it put on the bus (with a
 wall-clock timeout, counted as a stall), and advances exactly one period, the command acting
-from its actuation instant t_k + D. Fault injection stays deterministic: drops, delays and
-duplicates change how many commands are awaited, never the timing.
+from its actuation instant t_k + D. What does not depend on that command is done before it is
+awaited, while the controller computes: the integration up to the instant (the whole period for
+D >= T), and for D >= T the step's record (but for the command's fields) and the next step's raw
+sensor samples. Fault injection stays deterministic: drops, delays and duplicates change how
+many commands are awaited, never the timing.
 """
 from __future__ import annotations
 
