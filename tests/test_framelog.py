@@ -87,3 +87,13 @@ def test_shuffled_within_the_window_gives_a_log_without_backwards_timestamps(tmp
     assert log.issue_counts.get("backwards", 0) == 0
     assert len(log.timestamp) == stamps.size
     assert np.all(np.diff(log.timestamp) >= 0)
+
+
+def test_a_reader_error_writes_what_was_kept_back():
+    out = Collect()       # like python-can's writers: no on_error of its own
+    w = TimestampOrderedWriter(out)
+    for k in range(5):
+        w.on_message_received(frame(1.0 + k * 1e-3, tag=k))
+    assert out.frames == []
+    w.on_error(OSError("socket closed"))
+    assert [m.data[0] for m in out.frames] == list(range(5))

@@ -81,7 +81,13 @@ class TimestampOrderedWriter(can.Listener):
             self._write(heapq.heappop(self._heap))
 
     def on_error(self, exc: Exception) -> None:
-        self.writer.on_error(exc)
+        """The reader failed: write what is kept back (nothing received is lost), then tell
+        the writer (python-can's writers do not handle errors: then nothing more)."""
+        self.flush()
+        try:
+            self.writer.on_error(exc)
+        except NotImplementedError:
+            pass
 
     def stop(self) -> None:
         """Write what is kept back, then stop (flush and close) the writer."""
