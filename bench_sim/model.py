@@ -251,11 +251,14 @@ def plant_engine(requested: str = "auto") -> str:
 LOCKSTEP_COMPILED_MIN_S = 15.0
 
 
-def bench_plant_request(lockstep: bool, duration_s: float | None) -> str:
+def bench_plant_request(lockstep: bool, duration_s: float | None,
+                        run_duration_s: float | None = None) -> str:
     """The engine a bench node asks :class:`Plant` for: "lockstep" for a lockstep run of at
-    least :data:`LOCKSTEP_COMPILED_MIN_S` s (``duration_s`` None: until stopped), else "node"
-    (:func:`hil.jit.choose_engine`)."""
-    if lockstep and (duration_s is None or duration_s >= LOCKSTEP_COMPILED_MIN_S):
+    least :data:`LOCKSTEP_COMPILED_MIN_S` s, else "node" (:func:`hil.jit.choose_engine`). The
+    run's length is ``run_duration_s`` (a bench stopped from outside, as by ``hil run``) or
+    else ``duration_s`` (None: until stopped)."""
+    length = run_duration_s if run_duration_s is not None else duration_s
+    if lockstep and (length is None or length >= LOCKSTEP_COMPILED_MIN_S):
         return "lockstep"
     return "node"
 

@@ -145,11 +145,6 @@ class BenchOptions:
     capacity: int | None = None
 
 
-def run_length(options) -> float | None:
-    """The run's length (s) a bench's options say (None: until stopped)."""
-    return options.run_duration_s if options.run_duration_s is not None else options.duration_s
-
-
 class BenchNode:
     """The simulated bench on a python-can bus.
 
@@ -177,8 +172,9 @@ class BenchNode:
                              f"{self.period} s (the bench file's [integration] period)")
         self.lockstep = clock.simulated
         # Compiled where cached in long lockstep runs, with HIL_JIT=on (hil.jit.choose_engine)
-        self.plant = Plant(params, x0,
-                           engine=bench_plant_request(clock.simulated, run_length(self.options)))
+        opts = self.options
+        self.plant = Plant(params, x0, engine=bench_plant_request(clock.simulated, opts.duration_s,
+                                                                  opts.run_duration_s))
         self.sensors = sensors_from_params(params)
         self.injector = FaultInjector(scenario, self.period)
         # Lockstep: the guards measure silence in bench steps (the lockstep clock follows them),
@@ -564,12 +560,11 @@ class BenchNode:
         self._rec_arrival = rec["arrival_us"] if rec is not None else None
         self._rec_cycle = rec["cycle"] if rec is not None else None
         plant = self.plant
-        sensors = self.sensors
         injector = self.injector
         enc_codec = self.codecs.encoder_position
         prs_codec = self.codecs.chamber_pressures
         acc_codec = self.codecs.accelerometer
-        accel = sensors.accelerometer
+        accel = self.sensors.accelerometer
         msg_enc, msg_prs, msg_acc = self._msg_enc, self._msg_prs, self._msg_acc
         clock = self.clock
         stop = self.stop_event
@@ -594,7 +589,6 @@ class BenchNode:
         rest_s = (period_ns - d_apply) * 1e-9
         guard_ns = self._listen_guard_ns
         presampled = False    # lockstep: the next step's raw sensor samples are in ``raw``
-        raw = (0.0, 0.0, 0.0, 0.0)
         try:
             while started and not stop.is_set():
                 k = self.step
@@ -628,12 +622,9 @@ class BenchNode:
                 # drew the raw samples already, while waiting for the last command.
                 if presampled:
                     presampled = False
-                    y_raw, p1_raw, p2_raw, a_raw = raw
                 else:
-                    y_raw = sensors.encoder.sample(plant.y)
-                    p1_raw = sensors.pressure_1.sample(plant.p1)
-                    p2_raw = sensors.pressure_2.sample(plant.p2)
-                    a_raw = accel.sample(plant.a) if accel is not None else 0.0
+                    raw = self._sample_raw()
+                y_raw, p1_raw, p2_raw, a_raw = raw
                 y_meas = injector.position(y_raw)
                 p1_meas, p2_meas = injector.pressures(p1_raw, p2_raw)
                 counter = k & 0xFF
@@ -686,10 +677,7 @@ class BenchNode:
                             self._record_step(rec, i, k, t, wall, plant_y, plant_v, plant_a,
                                               plant_p1, plant_p2, y_meas, p1_meas, p2_meas, u,
                                               load, counter, applied, flags)
-                        raw = (sensors.encoder.sample(plant.y),
-                               sensors.pressure_1.sample(plant.p1),
-                               sensors.pressure_2.sample(plant.p2),
-                               accel.sample(plant.a) if accel is not None else 0.0)
+                        raw = self._sample_raw()
                         presampled = True
                     self._await_commands(markers)
                     if not at_tick and not latch:
@@ -764,6 +752,15 @@ class BenchNode:
         if opts.summary_path is not None:
             Path(opts.summary_path).write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _sample_raw(self) -> tuple:
+        """The sensors' readings of the plant now, before any injected fault: position (m),
+        chamber pressures (Pa), acceleration (m/s^2; 0.0 without an accelerometer)."""
+        plant, sensors = self.plant, self.sensors
+        accel = sensors.accelerometer
+        return (sensors.encoder.sample(plant.y), sensors.pressure_1.sample(plant.p1),
+                sensors.pressure_2.sample(plant.p2),
+                accel.sample(plant.a) if accel is not None else 0.0)
 
     def _flags(self, contact: bool) -> int:
         """The heartbeat's and the record's ``Flags`` now (``contact``: at an end stop)."""

@@ -96,18 +96,20 @@ def signals_held():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    from hil.procs import handlers_restored
+
     pending: list[int] = []
 
     def note(signum, _frame):
         pending.append(signum)
 
-    saved = {sig: signal.signal(sig, note) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        with handlers_restored((signal.SIGINT, signal.SIGTERM)):
+            signal.signal(signal.SIGINT, note)
+            signal.signal(signal.SIGTERM, note)
+            yield
     finally:
-        for sig, handler in saved.items():
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
-        for sig in dict.fromkeys(pending):
+        for sig in dict.fromkeys(pending):   # under the handlers put back
             signal.raise_signal(sig)
 
 

@@ -161,18 +161,25 @@ def install_stop_handlers(stop: threading.Event | None = None,
 
 
 @contextlib.contextmanager
-def stop_handlers(stop: threading.Event | None = None):
-    """:func:`install_stop_handlers` for the ``with`` block only: the SIGINT and SIGTERM
-    handlers there before are put back when it ends (a run called from Python, e.g. a notebook,
-    leaves Ctrl-C as it found it). Yields the stop event."""
-    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    event = install_stop_handlers(stop)
+def handlers_restored(signals=(signal.SIGINT, signal.SIGTERM)):
+    """The handlers of ``signals`` as they are now, put back when the ``with`` block ends
+    (in the main thread, the only one that can set them; elsewhere nothing to put back)."""
+    saved = {sig: signal.getsignal(sig) for sig in signals}
     try:
-        yield event
+        yield
     finally:
         if threading.current_thread() is threading.main_thread():
             for sig, handler in saved.items():
                 signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def stop_handlers(stop: threading.Event | None = None):
+    """:func:`install_stop_handlers` for the ``with`` block only: the SIGINT and SIGTERM
+    handlers there before are put back when it ends (a run called from Python, e.g. a notebook,
+    leaves Ctrl-C as it found it). Yields the stop event."""
+    with handlers_restored():
+        yield install_stop_handlers(stop)
 
 
 #: Environment variable of a node process started by ``hil run``: the fd of a pipe on which the

@@ -118,6 +118,9 @@ def test_a_bench_asks_for_the_compiled_plant_only_in_long_lockstep_runs():
     assert bench_plant_request(True, LOCKSTEP_COMPILED_MIN_S - 0.001) == "node"
     assert bench_plant_request(False, None) == "node"             # realtime: HIL_JIT=on only
     assert bench_plant_request(False, 3600.0) == "node"
+    # a bench stopped from outside (hil run): the run's length decides, not its own duration
+    assert bench_plant_request(True, None, LOCKSTEP_COMPILED_MIN_S - 0.001) == "node"
+    assert bench_plant_request(True, None, LOCKSTEP_COMPILED_MIN_S) == "lockstep"
 
 
 @pytest.mark.slow

@@ -59,7 +59,6 @@ import numpy as np
 from bench_sim.canopen.profiles import EncoderDevice, PressureDevice, ValveDevice
 from bench_sim.faults import CANOPEN_FRAMES, FaultInjector, Scenario
 from bench_sim.model import Plant, bench_plant_request
-from bench_sim.process import run_length
 from bench_sim.params import BenchParams
 from bench_sim.process import BENCH_RECORD, FLAG_END_STOP, FLAG_FAULT_INJECTION, FLAG_LOCKSTEP, \
     FLAG_WATCHDOG
@@ -167,8 +166,9 @@ class CanopenBenchNode:
         self.sdo_aborts_sent: list[dict] = []
         self._sync_hidden = False
         # Compiled where cached in long lockstep runs, with HIL_JIT=on (hil.jit.choose_engine)
-        self.plant = Plant(params, x0,
-                           engine=bench_plant_request(clock.simulated, run_length(self.options)))
+        opts = self.options
+        self.plant = Plant(params, x0, engine=bench_plant_request(clock.simulated, opts.duration_s,
+                                                                  opts.run_duration_s))
         self.sensors = sensors_from_params(params)
         self.sent: dict[str, int] = {}
         self._delayed: deque = deque()          # (due step, frame name, can.Message copy)
