@@ -113,3 +113,25 @@ def test_hil_firmware_params_command_writes_what_the_program_reads(binary, tmp_p
     bad = runner.invoke(cli, ["firmware", "params", "--test", "9"])
     assert bad.exit_code == 2 and "unknown scenario" in bad.output
     assert runner.invoke(cli, ["firmware", "--help"]).exit_code == 0
+
+
+def test_udp_multicast_bus_argument_is_checked(binary, tmp_path):
+    """A malformed udp_multicast bus is a bad argument (exit 2, naming it); outside a private
+    network namespace the bus is refused (multicast must not leave the machine: exit 1)."""
+    from hil.can.buses import in_private_netns
+
+    params = write_params(tmp_path / "p.txt", Controller.from_config(load_controller_config(),
+                                                                     load_bench_params()))
+    for spec, why in (("udp_multicast:1.2.3.4", "1.2.3.4 is not an IPv4 multicast group"),
+                      ("udp_multicast:239.1.1.1:70000", "port must be 1..65535"),
+                      ("udp_multicastx", "expected udp_multicast[:GROUP[:PORT]]")):
+        proc = subprocess.run([str(binary), "--params", str(params), "-i", spec, "--lockstep"],
+                              capture_output=True, text=True, timeout=10)
+        assert proc.returncode == 2, (spec, proc.stderr)
+        assert f"-i {spec}: {why}" in proc.stderr
+    if not in_private_netns():
+        proc = subprocess.run([str(binary), "--params", str(params), "-i", "udp_multicast",
+                               "--lockstep"], capture_output=True, text=True, timeout=10)
+        assert proc.returncode == 1
+        assert "udp_multicast refused: this network namespace has interfaces besides loopback" \
+            in proc.stderr

@@ -1,15 +1,15 @@
 /*
- * hilfw-controller - the reference firmware as a Linux program on a raw SocketCAN socket.
+ * hilfw-controller - the reference firmware as a Linux program on SocketCAN (or udp_multicast).
  *
  * The same controller node as `hil control` (hilfw/node.h mirrors hil/node/control_node.py), on
- * a CAN_RAW socket with kernel filters for the frames it needs, woken by clock_nanosleep at
- * absolute 1 ms deadlines (CLOCK_MONOTONIC, TIMER_ABSTIME), optionally SCHED_FIFO with locked
- * memory. --lockstep instead paces the loop by the bench's ChamberPressures frames, like
- * `hil control --clock lockstep`, so it interoperates frame for frame with `hil bench --clock
- * lockstep`. --replay runs the control step offline on a CSV of inputs (no CAN needed).
+ * a CAN_RAW socket with kernel filters for the frames it needs, or on python-can's udp_multicast
+ * bus (linux/bus.h), woken by clock_nanosleep at absolute 1 ms deadlines (CLOCK_MONOTONIC,
+ * TIMER_ABSTIME), optionally SCHED_FIFO with locked memory. --lockstep instead paces the loop
+ * by the bench's ChamberPressures frames, like `hil control --clock lockstep`, so it
+ * interoperates frame for frame with `hil bench --clock lockstep`. --replay runs the control step offline on a CSV of inputs (no CAN needed).
  *
- * Usage: hilfw-controller --params FILE [-i vcan0] [--duration S] [--lockstep] [--fifo PRIO]
- *        [--arm | --no-arm] [--replay CSV] [--quiet]      (see --help and docs/firmware.md)
+ * Usage: hilfw-controller --params FILE [-i vcan0 | -i udp_multicast] [--duration S] [--lockstep]
+ *        [--fifo PRIO] [--arm | --no-arm] [--replay CSV] [--quiet]  (see --help, docs/firmware.md)
  *
  * SIGINT/SIGTERM stop it cleanly: a last ValveCommand of 0 V with Enable = 0 and a STOPPED
  * heartbeat are sent before it exits. Exit status: 0 ok, 2 bad arguments or settings, 1 a
@@ -36,6 +36,7 @@
 #include "hilfw/e2e.h"
 #include "hilfw/frames.h"
 #include "hilfw/node.h"
+#include "bus.h"
 #include "params.h"
 
 static volatile sig_atomic_t stop_requested;
@@ -58,6 +59,7 @@ typedef struct {
     int quiet;
     double phase_us;      /* realtime: ticks this long after the bench's early encoder frames; <0 off */
     double fresh_wait_us; /* realtime: wait this long after the tick for this period's frames */
+    double lockstep_spin_us; /* lockstep: busy-wait this long for the bench's frame, then poll */
     int verbose;          /* a status line per second of wall time, and every state change */
 } options_t;
 
@@ -65,12 +67,18 @@ static void usage(FILE *out)
 {
     fprintf(out,
             "Usage: hilfw-controller --params FILE [options]\n"
-            "The C reference firmware's controller on a raw SocketCAN socket (1 ms loop).\n\n"
+            "The C reference firmware's controller on a raw SocketCAN socket (1 ms loop), or\n"
+            "on python-can's udp_multicast bus (the fallback bus of `hil run` without CAN).\n\n"
             "  -p, --params FILE     settings file (write it with hil.firmware.write_params)\n"
-            "  -i, --interface NAME  CAN interface (default vcan0)\n"
+            "  -i, --interface NAME  CAN interface (default vcan0), or udp_multicast[:GROUP[:PORT]]\n"
+            "                        (default group 239.74.163.2, port 43113: `hil run`'s; only\n"
+            "                        inside a private network namespace: `hil run --bus-only`,\n"
+            "                        then `hil attach RUN -- hilfw-controller ...`)\n"
             "  -d, --duration S      stop after S seconds in RUN (default: until SIGINT)\n"
             "      --arm-timeout S   give up if not armed after S seconds (default 10)\n"
             "      --lockstep        paced by the bench's ChamberPressures frames (simulator)\n"
+            "      --lockstep-spin-us US  lockstep: busy-wait up to US for the bench's frame\n"
+            "                        before blocking in poll (default 2000; 0: always poll)\n"
             "      --fifo PRIO       SCHED_FIFO priority 1..99 and mlockall (needs privileges)\n"
             "      --arm             arm once the sensor frames are plausible (default)\n"
             "      --no-arm          stay disarmed (INIT, 0 V) and only report\n"
@@ -94,6 +102,7 @@ static int parse_args(int argc, char **argv, options_t *o)
         {"replay", required_argument, NULL, 'R'},  {"quiet", no_argument, NULL, 'q'},
         {"phase-us", required_argument, NULL, 'P'}, {"fresh-wait-us", required_argument, NULL, 'W'},
         {"verbose", no_argument, NULL, 'v'},
+        {"lockstep-spin-us", required_argument, NULL, 'S'},
         {"help", no_argument, NULL, 'h'},          {NULL, 0, NULL, 0}};
     int ch;
     char *end;
@@ -103,6 +112,7 @@ static int parse_args(int argc, char **argv, options_t *o)
     o->arm_timeout_s = 10.0;
     o->phase_us = 50.0;
     o->fresh_wait_us = 400.0;
+    o->lockstep_spin_us = 2000.0;
     while ((ch = getopt_long(argc, argv, "p:i:d:qvh", longs, NULL)) != -1) {
         switch (ch) {
         case 'p': o->params = optarg; break;
@@ -144,6 +154,14 @@ static int parse_args(int argc, char **argv, options_t *o)
             o->fresh_wait_us = strtod(optarg, &end);
             if (*end != '\0' || !(o->fresh_wait_us >= 0.0) || o->fresh_wait_us >= 1e6) {
                 fprintf(stderr, "--fresh-wait-us: expected microseconds >= 0, got '%s'\n",
+                        optarg);
+                return -1;
+            }
+            break;
+        case 'S':
+            o->lockstep_spin_us = strtod(optarg, &end);
+            if (*end != '\0' || !(o->lockstep_spin_us >= 0.0) || o->lockstep_spin_us > 1e6) {
+                fprintf(stderr, "--lockstep-spin-us: expected microseconds 0..1e6, got '%s'\n",
                         optarg);
                 return -1;
             }
@@ -197,57 +215,7 @@ static int replay(const options_t *o, hilfw_params *p)
     return 0;
 }
 
-/* ---- SocketCAN ----------------------------------------------------------------------------- */
-
-static int open_can(const char *ifname)
-{
-    struct sockaddr_can addr;
-    struct ifreq ifr;
-    struct can_filter filters[5];
-    int s, rcvbuf = 1 << 20;
-    s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
-    if (s < 0) {
-        fprintf(stderr, "socket(PF_CAN, SOCK_RAW, CAN_RAW): %s%s\n", strerror(errno),
-                errno == EAFNOSUPPORT ? " (this kernel has no CAN support: run it in the VM "
-                                        "of tools/vcan_vm.py)" : "");
-        return -1;
-    }
-    memset(&ifr, 0, sizeof ifr);
-    if (strlen(ifname) >= sizeof ifr.ifr_name) {
-        fprintf(stderr, "interface name too long: %s\n", ifname);
-        close(s);
-        return -1;
-    }
-    strcpy(ifr.ifr_name, ifname);
-    if (ioctl(s, SIOCGIFINDEX, &ifr) < 0) {
-        fprintf(stderr, "interface %s: %s\n", ifname, strerror(errno));
-        close(s);
-        return -1;
-    }
-    /* Only the frames the controller needs, standard IDs only (filtering in the kernel). */
-    filters[0].can_id = HILFW_ID_ENCODER_POSITION;
-    filters[1].can_id = HILFW_ID_CHAMBER_PRESSURES;
-    filters[2].can_id = HILFW_ID_BENCH_HEARTBEAT;
-    filters[3].can_id = HILFW_ID_BENCH_EMERGENCY;
-    filters[4].can_id = HILFW_ID_ACCELEROMETER;
-    {
-        int i;
-        for (i = 0; i < 5; ++i) {
-            filters[i].can_mask = CAN_SFF_MASK | CAN_EFF_FLAG;
-        }
-    }
-    setsockopt(s, SOL_CAN_RAW, CAN_RAW_FILTER, filters, sizeof filters);
-    setsockopt(s, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
-    memset(&addr, 0, sizeof addr);
-    addr.can_family = AF_CAN;
-    addr.can_ifindex = ifr.ifr_ifindex;
-    if (bind(s, (struct sockaddr *)&addr, sizeof addr) < 0) {
-        fprintf(stderr, "bind %s: %s\n", ifname, strerror(errno));
-        close(s);
-        return -1;
-    }
-    return s;
-}
+/* ---- the loop ------------------------------------------------------------------------------ */
 
 static int64_t mono_ns(void)
 {
@@ -257,7 +225,8 @@ static int64_t mono_ns(void)
 }
 
 typedef struct {
-    int sock;
+    bus_t bus;
+    int64_t spin_ns;         /* lockstep: busy-wait this long for the bench's frame, then poll */
     hilfw_node node;
     hilfw_guard enc, prs, hb, em, acc;
     uint8_t cmd_counter, hb_counter, em_counter;
@@ -274,12 +243,7 @@ typedef struct {
 
 static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
 {
-    struct can_frame fr;
-    memset(&fr, 0, sizeof fr);
-    fr.can_id = id;
-    fr.can_dlc = 8;
-    memcpy(fr.data, data, 8);
-    if (write(c->sock, &fr, sizeof fr) != (ssize_t)sizeof fr) {
+    if (bus_write(&c->bus, id, data) != 0) {
         c->send_errors++;
     }
 }
@@ -377,30 +341,88 @@ static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t
 static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
 {
     struct can_frame fr;
-    while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
+    while (bus_read(&c->bus, &fr)) {
         handle(c, &fr, now_ns, cycle, (uint64_t)(mono_ns() / 1000));
+    }
+}
+
+/* Lockstep: one frame read while waiting; the ticks to advance if it ended the wait (see
+ * wait_lockstep), else -2. */
+static int lockstep_frame(ctl_t *c, const struct can_frame *fr, int64_t next_ns, int64_t cycle)
+{
+    int advance = 1;
+    handle(c, fr, next_ns, cycle, (uint64_t)(mono_ns() / 1000));
+    if (c->prs_trigger == 0) {
+        return -2;
+    }
+    c->consecutive_stalls = 0;
+    if (c->prs_trigger == 2) {
+        return 0;
+    }
+    if (c->prs_trigger == 1) {
+        const int raw = fr->data[HILFW_COUNTER_BYTE];
+        if (c->last_prs_raw >= 0) {
+            advance = (raw - c->last_prs_raw) & 0xFF;
+            if (advance > 15) {
+                advance = 1;
+            }
+        }
+        c->last_prs_raw = raw;
+    }
+    return advance;
+}
+
+/* A short pause between two looks at the socket while busy-waiting (about a microsecond): the
+ * x86 PAUSE instruction leaves the core's execution units to the other hardware thread (on a
+ * virtual machine often the other node's CPU). */
+static void spin_pause(void)
+{
+    int i;
+    for (i = 0; i < 16; ++i) {
+#if defined(__x86_64__) || defined(__i386__)
+        __asm__ __volatile__("pause");
+#elif defined(__aarch64__)
+        __asm__ __volatile__("yield");
+#endif
     }
 }
 
 /* Lockstep: wait for the next pressure trigger frame; returns the ticks to advance (0: a
  * repeated trigger, answer without advancing), 1 after 2 s without one (a stall), -1 after
- * MAX_STALLS stalls in a row (the bench is gone: give up). */
+ * MAX_STALLS stalls in a row (the bench is gone: give up). Once the bench has started, the
+ * first spin_ns of each wait read the socket without blocking in a loop (no wake-up latency:
+ * on a virtual machine waking a sleeping CPU costs tens to hundreds of microseconds), then
+ * poll(2). */
 #define MAX_STALLS 5
 static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
 {
     /* Before the bench's first frame: a heartbeat every 100 ms of wall time (the lockstep bench
      * starts when it sees one) for up to start_timeout_ns; afterwards 2 s stalls. */
     const int starting = c->last_prs_raw < 0;
-    const int64_t deadline = mono_ns() + (starting ? c->start_timeout_ns : 2000000000);
+    const int64_t begin = mono_ns();
+    const int64_t deadline = begin + (starting ? c->start_timeout_ns : 2000000000);
+    const int64_t spin_until = starting ? 0 : begin + c->spin_ns;
     int64_t next_hb = 0;
     struct pollfd pfd;
-    pfd.fd = c->sock;
+    pfd.fd = c->bus.fd;
     pfd.events = POLLIN;
     c->prs_trigger = 0;
     while (!stop_requested) {
         struct can_frame fr;
         const int64_t now = mono_ns();
         int64_t left = deadline - now;
+        int advance;
+        if (now < spin_until) {
+            if (!bus_read(&c->bus, &fr)) {
+                spin_pause();
+                continue;
+            }
+            advance = lockstep_frame(c, &fr, next_ns, cycle);
+            if (advance != -2) {
+                return advance;
+            }
+            continue;
+        }
         if (starting && left > 0) {
             if (now >= next_hb) {
                 heartbeat(c, next_ns - 1000000, 1, c->flags);
@@ -421,24 +443,9 @@ static int wait_lockstep(ctl_t *c, int64_t next_ns, int64_t cycle)
         if (poll(&pfd, 1, (int)(left / 1000000) + 1) <= 0) {
             continue;
         }
-        while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
-            handle(c, &fr, next_ns, cycle, (uint64_t)(mono_ns() / 1000));
-            if (c->prs_trigger != 0) {
-                int advance = 1;
-                c->consecutive_stalls = 0;
-                if (c->prs_trigger == 2) {
-                    return 0;
-                }
-                if (c->prs_trigger == 1) {
-                    const int raw = fr.data[HILFW_COUNTER_BYTE];
-                    if (c->last_prs_raw >= 0) {
-                        advance = (raw - c->last_prs_raw) & 0xFF;
-                        if (advance > 15) {
-                            advance = 1;
-                        }
-                    }
-                    c->last_prs_raw = raw;
-                }
+        while (bus_read(&c->bus, &fr)) {
+            advance = lockstep_frame(c, &fr, next_ns, cycle);
+            if (advance != -2) {
                 return advance;
             }
         }
@@ -464,7 +471,7 @@ static struct timespec ns_ts(int64_t ns)
 static void wait_fresh(ctl_t *c, int64_t until_ns, int64_t cycle)
 {
     struct pollfd pfd;
-    pfd.fd = c->sock;
+    pfd.fd = c->bus.fd;
     pfd.events = POLLIN;
     while (!(c->node.enc_new && c->node.prs_new)) {
         const int64_t left = until_ns - mono_ns();
@@ -496,7 +503,7 @@ static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t
     const int64_t deadline = mono_ns() + timeout_ns;
     int64_t ref, t0, now;
     struct pollfd pfd;
-    pfd.fd = c->sock;
+    pfd.fd = c->bus.fd;
     pfd.events = POLLIN;
     drain(c, mono_ns(), 0); /* queued frames say nothing about the phase */
     c->node.enc_new = false;
@@ -506,7 +513,7 @@ static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t
             continue;
         }
         now = mono_ns();
-        while (recv(c->sock, &fr, sizeof fr, MSG_DONTWAIT) == (ssize_t)sizeof fr) {
+        while (bus_read(&c->bus, &fr)) {
             handle(c, &fr, now, 0, (uint64_t)(now / 1000));
         }
         if (c->node.enc_new) {
@@ -547,10 +554,17 @@ static int run_can(const options_t *o, hilfw_params *p)
     const int64_t fresh_wait_ns = (int64_t)(o->fresh_wait_us * 1e3);
     int status = 0;
     uint8_t enc_echo = 0;
-    c.sock = open_can(o->interface);
-    if (c.sock < 0) {
-        return 1;
+    {
+        /* the frames the controller reads (the kernel filter on SocketCAN) */
+        static const uint32_t ids[] = {HILFW_ID_ENCODER_POSITION, HILFW_ID_CHAMBER_PRESSURES,
+                                       HILFW_ID_BENCH_HEARTBEAT, HILFW_ID_BENCH_EMERGENCY,
+                                       HILFW_ID_ACCELEROMETER};
+        const int opened = bus_open(&c.bus, o->interface, ids, sizeof ids / sizeof ids[0]);
+        if (opened != 0) {
+            return opened == -2 ? 2 : 1;
+        }
     }
+    c.spin_ns = (int64_t)(o->lockstep_spin_us * 1e3);
     p->node.lockstep = o->lockstep != 0;
     p->node.auto_arm = o->arm != 0;
     hilfw_node_init(&c.node, &p->controller, &p->watchdog, &p->node);
@@ -704,7 +718,11 @@ static int run_can(const options_t *o, hilfw_params *p)
                 c.enc.lost, c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.hb.counts[0],
                 c.unknown);
     }
-    close(c.sock);
+    if (!o->quiet && c.bus.udp) {
+        fprintf(stderr, "udp_multicast: undecodable datagrams %u, frames of other identifiers %u "
+                        "(this program's own among them)\n", c.bus.undecodable, c.bus.other_ids);
+    }
+    bus_close(&c.bus);
     return status;
 }
 
