@@ -21,7 +21,10 @@ and the controller Python: so the full run's 20 s shows the compiled bench, ``--
 the Python one; ``plant_engine`` says which) and MIL with ``HIL_JIT=off`` (Python; the default
 takes the compiled loops from the cache): ``native_jit_on``, ``mil_python_realtime_factor``.
 ``floor``: two processes exchanging a lockstep step's frames and computing nothing
-(:mod:`benchmarks.lockstep_floor`): the round trip no lockstep step can beat on this bus. The machine's load average is recorded:
+(:mod:`benchmarks.lockstep_floor`): the round trip no lockstep step can beat on this bus.
+``firmware_node``: the bench started directly against the C firmware's program
+(``hilfw-controller -i udp_multicast --lockstep``) and, alternating, against ``hil control``
+(:mod:`benchmarks.lockstep_pair`): the controller's cycle out of Python, same records. The machine's load average is recorded:
 these machines are shared, and every number must be read with it.
 """
 from __future__ import annotations
@@ -163,6 +166,46 @@ def _floor(steps: int) -> dict:
         return {"error": res.stderr[-1000:]}
 
 
+def _pair(seconds: float, rounds: int) -> dict:
+    """The bench against the C firmware's program and against ``hil control``, started directly
+    (:mod:`benchmarks.lockstep_pair`), in a private network namespace unless this process is in
+    one already; built first (``make -C firmware_ref linux``)."""
+    import shutil
+
+    from hil.can.buses import netns_command
+    from hil.paths import FIRMWARE
+
+    if shutil.which("make") is None or shutil.which("cc") is None:
+        return {"error": "no make or C compiler: hilfw-controller cannot be built"}
+    build = subprocess.run(["make", "-C", str(FIRMWARE), "linux"], capture_output=True,
+                           text=True)
+    if build.returncode != 0:
+        return {"error": (build.stdout + build.stderr)[-1000:]}
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = [sys.executable, "-m", "benchmarks.lockstep_pair", str(seconds), tmp,
+                str(rounds)]
+        if os.environ.get("HIL_NETNS") != "1":
+            argv = netns_command(argv)
+        res = subprocess.run(argv, cwd=str(ROOT), capture_output=True, text=True,
+                             timeout=rounds * (seconds * 120 + 300))
+    try:
+        runs = json.loads(res.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return {"error": res.stderr[-1000:]}
+    out = {"note": "hil bench --clock lockstep against hilfw-controller -i udp_multicast "
+                   "--lockstep (C) and against hil control --clock lockstep (Python), started "
+                   "directly: no hil run around them (no frame logger); bit-identical bench "
+                   "records (tests/test_firmware_udp.py)", "runs": runs}
+    for kind in ("firmware", "python"):
+        rows = runs.get(kind, [])
+        out[kind] = {"realtime_factor": _median(rows, "realtime_factor"),
+                     "step_us_p50": _median(rows, "step_us_p50"),
+                     "step_us_mean": _median(rows, "step_us_mean")}
+    f, p = out["firmware"]["realtime_factor"], out["python"]["realtime_factor"]
+    out["firmware_over_python"] = round(f / p, 3) if f and p else None
+    return out
+
+
 def _median(rows: list, key: str):
     vals = [r[key] for r in rows if r.get(key) is not None]
     return float(np.median(vals)) if vals else None
@@ -223,6 +266,7 @@ def run(quick: bool = False) -> dict:
                      "heartbeats_after_s": _median(rows, "heartbeats_after_s"),
                      "total_s": _median(rows, "total_s"),
                      "lockstep_over_mil": round(f / mil_f, 3) if f and mil_f else None}
+    out["firmware_node"] = _pair(seconds, rounds)
     out["target_realtime_factor"] = 5.0
     return out
 
