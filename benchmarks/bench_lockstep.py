@@ -24,7 +24,8 @@ takes the compiled loops from the cache): ``native_jit_on``, ``mil_python_realti
 (:mod:`benchmarks.lockstep_floor`): the round trip no lockstep step can beat on this bus.
 ``firmware_node``: the bench started directly against the C firmware's program
 (``hilfw-controller -i udp_multicast --lockstep``) and, alternating, against ``hil control``
-(:mod:`benchmarks.lockstep_pair`): the controller's cycle out of Python, same records. The machine's load average is recorded:
+(:mod:`benchmarks.lockstep_pair`): the controller's cycle out of Python, same records.
+The machine's load average is recorded:
 these machines are shared, and every number must be read with it.
 """
 from __future__ import annotations
@@ -266,7 +267,7 @@ def run(quick: bool = False) -> dict:
                      "heartbeats_after_s": _median(rows, "heartbeats_after_s"),
                      "total_s": _median(rows, "total_s"),
                      "lockstep_over_mil": round(f / mil_f, 3) if f and mil_f else None}
-    out["firmware_node"] = _pair(seconds, rounds)
+    out["firmware_node"] = _pair(seconds, rounds + 1)   # its runs are short: one round more
     out["target_realtime_factor"] = 5.0
     return out
 

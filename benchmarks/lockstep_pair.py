@@ -35,7 +35,8 @@ def _factor(record: Path) -> dict:
     steps = np.diff(w)[len(w) // 10:] * 1e-3          # the first tenth warms up
     wall = (w[-1] - w[len(w) // 10]) * 1e-9
     sim = float(b["t"][-1] - b["t"][len(w) // 10])
-    return {"realtime_factor": round(sim / wall, 3), "step_us_p50": round(float(np.median(steps)), 1),
+    return {"realtime_factor": round(sim / wall, 3),
+            "step_us_p50": round(float(np.median(steps)), 1),
             "step_us_mean": round(float(steps.mean()), 1), "steps": int(len(b))}
 
 

@@ -91,6 +91,9 @@ def test_bench_and_controller_started_separately_in_a_bus_only_namespace(tmp_pat
     commands = sum(1 for m in can.LogReader(str(out / "frames.log"))
                    if m.arbitration_id == CODECS.valve_command.frame_id)
     assert commands == result["commands_sent"]
+    # ... holding its frames while the lockstep nodes ran (their heartbeats' flag), none lost
+    ended = json.loads((out / "run.json").read_text())
+    assert ended["frame_log_lockstep_holds"] >= 1 and ended["frame_log_late"] == 0
     # Attaching to the ended run is bad input, naming why.
     p = subprocess.run(HIL + ["attach", str(out), "--", "true"], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=60)

@@ -289,6 +289,108 @@ def test_a_held_notifier_leaves_frames_queued_and_loses_none():
     assert r["small"]["held_batches"] >= 1 and r["small"]["before_release"] > 0
 
 
+_HOLD_LIMITS_CHILD = textwrap.dedent("""
+    import json, socket, time
+    import can
+    from hil.rt.busio import BatchNotifier
+    ch = "239.74.163.2"
+    tx = can.Bus(interface="udp_multicast", channel=ch, fd=False)
+    out = {}
+    for name, kwargs in (("idle", {"idle_s": 0.3}), ("max_hold", {"max_hold_s": 0.3})):
+        rx = can.Bus(interface="udp_multicast", channel=ch, fd=False)
+        rx._multicast._socket.setsockopt(socket.SOL_SOCKET, 33, 1 << 24)  # far from half full
+        got = []
+        class Keep(can.Listener):
+            def on_message_received(self, msg):
+                got.append(bytes(msg.data))
+        notifier = BatchNotifier(rx, [Keep()])
+        time.sleep(0.05)
+        held = notifier.hold(**kwargs)
+        if name == "idle":        # one burst, then a quiet bus
+            n = 300
+            for k in range(n):
+                tx.send(can.Message(arbitration_id=0x100, data=k.to_bytes(2, "big") * 4,
+                                    is_extended_id=False))
+        else:                     # traffic that never pauses for long
+            n = 150
+            for k in range(n):
+                tx.send(can.Message(arbitration_id=0x100, data=k.to_bytes(2, "big") * 4,
+                                    is_extended_id=False))
+                time.sleep(0.01)
+        deadline = time.monotonic() + 10.0    # handed over while still held
+        while len(got) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        out[name] = {"held": held, "n": n, "got": [g[:2].hex() for g in got],
+                     "held_batches": notifier.held_batches}
+        notifier.stop()
+        rx.shutdown()
+    tx.shutdown()
+    print(json.dumps(out))
+""")
+
+
+def test_a_held_notifier_reads_when_the_bus_is_idle_or_after_its_longest_hold():
+    """hold(idle_s=...): a quiet bus (the nodes stopped) hands the held frames over without a
+    release; hold(max_hold_s=...): a batch at least that often under steady traffic."""
+    ok, why = netns_available()
+    if not ok:
+        pytest.skip(f"no private network namespace: {why}")
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    env.pop("HIL_NETNS", None)
+    proc = subprocess.run(netns_command([sys.executable, "-c", _HOLD_LIMITS_CHILD]),
+                          capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in ("idle", "max_hold"):
+        case = r[name]
+        assert case["held"] is True
+        assert case["got"] == [k.to_bytes(2, "big").hex() for k in range(case["n"])], name
+    assert r["idle"]["held_batches"] >= 1
+    # 1.5 s of traffic with a batch at least every 0.3 s
+    assert r["max_hold"]["held_batches"] >= 3
+
+
+def test_bus_only_logger_is_held_while_heartbeats_say_lockstep():
+    from bench_sim.process import FLAG_LOCKSTEP as BENCH_LOCKSTEP
+    from hil.can.frames import load_codecs
+    from hil.node.control_node import FLAG_LOCKSTEP as CONTROLLER_LOCKSTEP
+    from hil.run.busonly import LOCKSTEP_HOLD_S, LOCKSTEP_IDLE_S, LockstepHold
+
+    calls = []
+
+    class Notifier:
+        def hold(self, max_hold_s=None, idle_s=None):
+            calls.append(("hold", max_hold_s, idle_s))
+            return True
+
+        def release(self):
+            calls.append(("release",))
+
+    codecs = load_codecs()
+
+    def heartbeat(codec, flags, counter=0):
+        return can.Message(arbitration_id=codec.frame_id, data=codec.pack(1, 0, flags, 0, counter),
+                           is_extended_id=False)
+
+    watch = LockstepHold(codecs, Notifier())
+    watch.on_message_received(heartbeat(codecs.bench_heartbeat, 0x01))       # realtime: nothing
+    assert calls == []
+    watch.on_message_received(heartbeat(codecs.bench_heartbeat, BENCH_LOCKSTEP | 0x01))
+    watch.on_message_received(heartbeat(codecs.controller_heartbeat, CONTROLLER_LOCKSTEP))
+    assert calls == [("hold", LOCKSTEP_HOLD_S, LOCKSTEP_IDLE_S)] and watch.holding
+    # other frames, a short heartbeat, the bench's flag in the controller's heartbeat: ignored
+    watch.on_message_received(can.Message(arbitration_id=codecs.valve_command.frame_id,
+                                          data=bytes(8), is_extended_id=False))
+    watch.on_message_received(can.Message(arbitration_id=codecs.bench_heartbeat.frame_id,
+                                          data=b"\x00\x00\x00", is_extended_id=False))
+    assert len(calls) == 1
+    watch.on_message_received(heartbeat(codecs.controller_heartbeat,
+                                        BENCH_LOCKSTEP & ~CONTROLLER_LOCKSTEP))
+    assert calls[-1] == ("release",) and not watch.holding
+    watch.on_message_received(heartbeat(codecs.bench_heartbeat, BENCH_LOCKSTEP))
+    assert calls[-1][0] == "hold" and watch.holds == 2
+
+
 def test_hold_does_nothing_where_the_queue_is_unknown():
     bus = can.Bus(interface="virtual", channel="hold-test")
     from hil.rt.busio import BatchNotifier

@@ -490,8 +490,10 @@ class BatchNotifier:
     nodes keep a core busy, so every batch the listeners take stalls one of them; held, the
     frames stay queued in the socket (kernel memory, nothing copied) and are handed over only
     when the queue is half full (checked every ``interval_s``), at :meth:`release` or at
-    :meth:`stop`. Their kernel receive timestamps are kept either way. Where the queue's fill is
-    not known (not udp_multicast), :meth:`hold` does nothing.
+    :meth:`stop`; with ``idle_s`` also once nothing new came for that long (the nodes
+    stopped), with ``max_hold_s`` once that long passed since the last batch. Their kernel
+    receive timestamps are kept either way. Where the queue's fill is not known (not
+    udp_multicast), :meth:`hold` does nothing.
 
     Args:
         bus: the listeners' own bus connection.
@@ -499,7 +501,8 @@ class BatchNotifier:
         interval_s: sleep between batches (s).
 
     Attributes:
-        held_batches: batches read because a held queue reached half its buffer.
+        held_batches: batches read while held (the queue half full, idle, or ``max_hold_s``
+            passed).
     """
 
     def __init__(self, bus: can.BusABC, listeners, interval_s: float = 2e-3):
@@ -511,6 +514,11 @@ class BatchNotifier:
         self.exception: BaseException | None = None
         self.held_batches = 0
         self._held = False
+        self._max_hold_ns = 0           # 0: no limit
+        self._idle_ns = 0               # 0: not read when idle
+        self._last_batch_ns = 0
+        self._last_fill = -1
+        self._fill_changed_ns = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="batch-notifier", daemon=True)
         self._thread.start()
@@ -519,9 +527,12 @@ class BatchNotifier:
         for listener in self.listeners:
             listener.on_message_received(msg)
 
-    def hold(self) -> bool:
-        """Leave frames queued until the socket's queue is half full (see above); True if the
-        queue's fill is known, so that it holds."""
+    def hold(self, max_hold_s: float | None = None, idle_s: float | None = None) -> bool:
+        """Leave frames queued until the socket's queue is half full, or (``idle_s``, s) nothing
+        new came for that long, or (``max_hold_s``, s) that long after the last batch (see
+        above); True if the queue's fill is known, so that it holds."""
+        self._max_hold_ns = int(max_hold_s * 1e9) if max_hold_s else 0
+        self._idle_ns = int(idle_s * 1e9) if idle_s else 0
         self._held = self._reader.queue() is not None
         return self._held
 
@@ -537,6 +548,14 @@ class BatchNotifier:
         if fill is None or 2 * fill[0] >= fill[1]:
             self.held_batches += 1
             return True
+        now = time.monotonic_ns()
+        if fill[0] != self._last_fill:
+            self._last_fill = fill[0]
+            self._fill_changed_ns = now
+        if (self._max_hold_ns and now - self._last_batch_ns >= self._max_hold_ns) or (
+                self._idle_ns and fill[0] > 0 and now - self._fill_changed_ns >= self._idle_ns):
+            self.held_batches += 1
+            return True
         return False
 
     def _run(self) -> None:
@@ -545,6 +564,7 @@ class BatchNotifier:
         try:
             while not stopped():
                 if self._due():
+                    self._last_batch_ns = time.monotonic_ns()
                     read(handle, 0)
                 time.sleep(interval)
             read(handle, 0)   # what came until the stop

@@ -15,6 +15,13 @@ CMD`` then runs any command inside that namespace, on that bus::
 SIGINT/SIGTERM end it (exit 0: that is how it ends); the namespace ends with its last process.
 On a bus every process of the host already shares (socketcan vcan0, a physical interface) there
 is nothing to keep: start the nodes directly.
+
+The frame logger reads in 2 ms batches (:class:`hil.rt.busio.BatchNotifier`: no sender waits on
+its wake-up) and, while the nodes' heartbeats say lockstep, holds its frames in its socket and
+reads them in bulk when the run pauses or ends (:class:`LockstepHold`): both lockstep nodes keep
+a core busy, and on two cores every batch it takes stalls one of them, as in a lockstep
+``hil run`` (the C firmware's program as the controller, 20 s of test 1, ``HIL_JIT=on``, one run
+each: 4.2x real time with a batch every second, 6.7x held until the run ended).
 """
 from __future__ import annotations
 
@@ -26,7 +33,51 @@ import can
 
 from hil.errors import UserInputError
 
-__all__ = ["keep_bus"]
+__all__ = ["keep_bus", "LockstepHold", "LOCKSTEP_HOLD_S", "LOCKSTEP_IDLE_S"]
+
+#: While lockstep nodes run, the bus-only logger reads its held frames at least this often (s),
+#: and once the bus was quiet for LOCKSTEP_IDLE_S (the nodes stopped).
+LOCKSTEP_HOLD_S = 10.0
+LOCKSTEP_IDLE_S = 0.5
+
+
+class LockstepHold(can.Listener):
+    """Holds a :class:`hil.rt.busio.BatchNotifier` while the nodes on the bus run in lockstep.
+
+    A bench or controller heartbeat with its node's lockstep flag (``bench_sim.process.
+    FLAG_LOCKSTEP``, ``hil.node.control_node.FLAG_LOCKSTEP``) holds it: a batch when its queue
+    is half full, once the bus was quiet for :data:`LOCKSTEP_IDLE_S` (the run ended) or at least
+    every :data:`LOCKSTEP_HOLD_S` (so that this listener still sees the heartbeats); a heartbeat
+    without the flag (a node in real time) releases it. Heartbeats are not E2E-checked here: a
+    corrupted one only changes when the log is written, never what.
+
+    Attributes:
+        holds: how often it started holding.
+    """
+
+    def __init__(self, codecs, notifier=None):
+        from bench_sim.process import FLAG_LOCKSTEP as BENCH_LOCKSTEP
+        from hil.node.control_node import FLAG_LOCKSTEP as CONTROLLER_LOCKSTEP
+
+        self.flags = {codecs.bench_heartbeat.frame_id: BENCH_LOCKSTEP,
+                      codecs.controller_heartbeat.frame_id: CONTROLLER_LOCKSTEP}
+        self.flags_byte = next(s.start_bit for s in codecs.bench_heartbeat.signals
+                               if s.name == "Flags") // 8
+        self.notifier = notifier
+        self.holding = False
+        self.holds = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        flag = self.flags.get(msg.arbitration_id)
+        if flag is None or len(msg.data) != 8 or self.notifier is None:
+            return
+        if msg.data[self.flags_byte] & flag:
+            if not self.holding:
+                self.holding = self.notifier.hold(LOCKSTEP_HOLD_S, LOCKSTEP_IDLE_S)
+                self.holds += 1 if self.holding else 0
+        elif self.holding:
+            self.notifier.release()
+            self.holding = False
 
 
 def keep_bus(bus, out, force: bool, log_format: str = "log") -> int:
@@ -72,7 +123,12 @@ def keep_bus(bus, out, force: bool, log_format: str = "log") -> int:
     except BaseException:
         log_bus.shutdown()
         raise
-    notifier = can.Notifier(log_bus, [logger], timeout=0.1)
+    from hil.can.frames import load_codecs
+    from hil.rt.busio import BatchNotifier
+
+    watch = LockstepHold(load_codecs())
+    notifier = BatchNotifier(log_bus, [logger, watch])
+    watch.notifier = notifier
     stop = install_stop_handlers()
     click.echo(f"{plan.message}\nbus-only: {plan.describe()} kept in the private network "
                f"namespace of pid {record['netns_pid']}; frames logged to {log_path}.\n"
@@ -87,6 +143,10 @@ def keep_bus(bus, out, force: bool, log_format: str = "log") -> int:
         notifier.stop()
         log_bus.shutdown()
     record["stopped"] = time.strftime("%Y%m%d-%H%M%S")
+    record["frame_log_lockstep_holds"] = watch.holds
+    record["frame_log_held_batches"] = notifier.held_batches
+    record["frame_log_reordered"] = logger.reordered
+    record["frame_log_late"] = logger.late
     _write_record(run_dir, record)
     click.echo(f"bus-only: ended; frame log {log_path}", err=True)
     return 0
