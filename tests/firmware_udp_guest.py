@@ -5,6 +5,8 @@ Usage: python firmware_udp_guest.py ROOT WORKDIR SECONDS
 
 1. ``layout``: a raw socket in the group catches the program's first datagrams (its start-up
    heartbeats); each is checked against python-can's own ``pack_message`` of what it decodes.
+   Then six datagrams that are not a classic data frame in that layout are sent to it (its
+   summary must count them as undecodable).
 2. ``firmware`` / ``python``: ``hil bench --clock lockstep`` for SECONDS of bench time, once with
    the C program as the controller and once with ``hil control --clock lockstep``; the bench's
    summaries and records are left in WORKDIR (``fw-bench.*``, ``py-bench.*``).
@@ -60,15 +62,31 @@ sock.bind(("", PORT))
 sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                 struct.pack("=4sl", socket.inet_aton(GROUP), socket.INADDR_ANY))
 sock.settimeout(5.0)
-fw = firmware("--lockstep", "--arm-timeout", "2")   # no bench: heartbeats while it waits
+fw = firmware("--lockstep", "--arm-timeout", "5")   # no bench: heartbeats while it waits
 datagrams = []
 try:
     while len(datagrams) < 3:
         datagrams.append(sock.recv(4096))
 except socket.timeout:
     pass
-stop(fw)
+# What it must count and ignore: not python-can's layout of a classic data frame.
+import can  # noqa: E402
+
+good = pack_message(can.Message(arbitration_id=0x031, data=bytes(8), is_extended_id=False))
+bad = [b"not msgpack", good[:-3], good + b"\x00",
+       pack_message(can.Message(arbitration_id=0x031, is_remote_frame=True, dlc=8,
+                                is_extended_id=False)),
+       pack_message(can.Message(arbitration_id=0x031, data=bytes(12), is_fd=True,
+                                is_extended_id=False)),
+       pack_message(can.Message(arbitration_id=0x031, data=bytes(8), channel="x",
+                                is_extended_id=False))]
+for raw in bad:
+    sock.sendto(raw, (GROUP, PORT))
+time.sleep(0.3)
+_, fw_err = stop(fw)
 sock.close()
+out["malformed_sent"] = len(bad)
+out["layout_stderr"] = fw_err[-1500:]
 layout = []
 for raw in datagrams:
     msg = unpack_message(raw, check=True)

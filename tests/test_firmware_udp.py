@@ -54,6 +54,15 @@ def test_datagrams_are_python_cans_layout(guest):
                      "fast_decoder": True, "crc_ok": True}
 
 
+def test_datagrams_of_another_layout_are_counted_and_ignored(guest):
+    """Garbage, a truncated or extended datagram, a remote frame, an FD frame, a channel name:
+    each one counted as undecodable, none taken for a frame."""
+    out, _ = guest
+    assert out["malformed_sent"] == 6
+    assert "udp_multicast: undecodable datagrams 6," in out["layout_stderr"], out
+    assert "pressure accepted 0 rejected 0" in out["layout_stderr"]
+
+
 def test_lockstep_firmware_gives_the_bench_the_python_controllers_records(guest):
     out, work = guest
     steps = int(SECONDS * 1000)
