@@ -6,7 +6,8 @@
  * bus (linux/bus.h), woken by clock_nanosleep at absolute 1 ms deadlines (CLOCK_MONOTONIC,
  * TIMER_ABSTIME), optionally SCHED_FIFO with locked memory. --lockstep instead paces the loop
  * by the bench's ChamberPressures frames, like `hil control --clock lockstep`, so it
- * interoperates frame for frame with `hil bench --clock lockstep`. --replay runs the control step offline on a CSV of inputs (no CAN needed).
+ * interoperates frame for frame with `hil bench --clock lockstep`. --replay runs the control
+ * step offline on a CSV of inputs (no CAN needed).
  *
  * Usage: hilfw-controller --params FILE [-i vcan0 | -i udp_multicast] [--duration S] [--lockstep]
  *        [--fifo PRIO] [--arm | --no-arm] [--replay CSV] [--quiet]  (see --help, docs/firmware.md)
@@ -70,8 +71,9 @@ static void usage(FILE *out)
             "The C reference firmware's controller on a raw SocketCAN socket (1 ms loop), or\n"
             "on python-can's udp_multicast bus (the fallback bus of `hil run` without CAN).\n\n"
             "  -p, --params FILE     settings file (write it with hil.firmware.write_params)\n"
-            "  -i, --interface NAME  CAN interface (default vcan0), or udp_multicast[:GROUP[:PORT]]\n"
-            "                        (default group 239.74.163.2, port 43113: `hil run`'s; only\n"
+            "  -i, --interface NAME  CAN interface (default vcan0), or\n"
+            "                        udp_multicast[:GROUP[:PORT]] (default group 239.74.163.2,\n"
+            "                        port 43113: `hil run`'s fallback bus; only\n"
             "                        inside a private network namespace: `hil run --bus-only`,\n"
             "                        then `hil attach RUN -- hilfw-controller ...`)\n"
             "  -d, --duration S      stop after S seconds in RUN (default: until SIGINT)\n"
