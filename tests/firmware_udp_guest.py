@@ -81,9 +81,8 @@ bad = [b"not msgpack", good[:-3], good + b"\x00",
        pack_message(can.Message(arbitration_id=0x031, data=bytes(8), channel="x",
                                 is_extended_id=False))]
 for raw in bad:
-    sock.sendto(raw, (GROUP, PORT))
-time.sleep(0.3)
-_, fw_err = stop(fw)
+    sock.sendto(raw, (GROUP, PORT))   # queued to every member when sendto returns
+_, fw_err = stop(fw)                   # it counts what is still queued at its stop
 sock.close()
 out["malformed_sent"] = len(bad)
 out["layout_stderr"] = fw_err[-1500:]

@@ -398,6 +398,17 @@ int bus_write(bus_t *b, uint32_t id, const uint8_t data[8])
     }
 }
 
+void bus_count_rest(bus_t *b)
+{
+    struct can_frame fr;
+    if (!b->udp) {
+        return;
+    }
+    while (bus_read(b, &fr)) {
+        b->left_at_stop++;
+    }
+}
+
 void bus_close(bus_t *b)
 {
     if (b->fd >= 0) {

@@ -29,6 +29,7 @@ typedef struct {
     uint16_t port_be;
     uint32_t undecodable;    /* udp: datagrams not in python-can's layout (ignored) */
     uint32_t other_ids;      /* udp: frames with an identifier the controller does not read */
+    uint32_t left_at_stop;   /* udp: frames the controller reads, still queued when it stopped */
 } bus_t;
 
 /** Open `name` (see above): 0; on failure print why on stderr and return -2 for a malformed
@@ -40,6 +41,10 @@ int bus_read(bus_t *b, struct can_frame *fr);
 
 /** Send an 8-byte classic frame; 0 on success, -1 on error (errno set). */
 int bus_write(bus_t *b, uint32_t id, const uint8_t data[8]);
+
+/** At the stop: read what is still queued only to count it (undecodable, other identifiers,
+ *  left unread), so that the summary's counts cover every datagram that reached the socket. */
+void bus_count_rest(bus_t *b);
 
 void bus_close(bus_t *b);
 

@@ -720,9 +720,11 @@ static int run_can(const options_t *o, hilfw_params *p)
                 c.enc.lost, c.prs.counts[0], hilfw_guard_rejected(&c.prs), c.hb.counts[0],
                 c.unknown);
     }
+    bus_count_rest(&c.bus);
     if (!o->quiet && c.bus.udp) {
         fprintf(stderr, "udp_multicast: undecodable datagrams %u, frames of other identifiers %u "
-                        "(this program's own among them)\n", c.bus.undecodable, c.bus.other_ids);
+                        "(this program's own among them), frames left unread at the stop %u\n",
+                c.bus.undecodable, c.bus.other_ids, c.bus.left_at_stop);
     }
     bus_close(&c.bus);
     return status;
