@@ -319,16 +319,13 @@ static int open_socketcan(bus_t *b, const char *ifname, const uint32_t *ids, siz
     return 0;
 }
 
-static const uint32_t *bus_ids;
-static size_t bus_n_ids;
-
 int bus_open(bus_t *b, const char *name, const uint32_t *ids, size_t n_ids)
 {
     const size_t n = strlen(UDP_PREFIX);
     memset(b, 0, sizeof *b);
     b->fd = -1;
-    bus_ids = ids;
-    bus_n_ids = n_ids;
+    b->ids = ids;
+    b->n_ids = n_ids;
     if (strncmp(name, UDP_PREFIX, n) == 0) {
         return open_udp(b, name + n);
     }
@@ -337,14 +334,14 @@ int bus_open(bus_t *b, const char *name, const uint32_t *ids, size_t n_ids)
 
 /* ---- frames -------------------------------------------------------------------------------- */
 
-static int wanted(const struct can_frame *fr)
+static int wanted(const bus_t *b, const struct can_frame *fr)
 {
     size_t i;
     if (fr->can_id & CAN_EFF_FLAG) {
         return 0; /* the kernel filter passes standard identifiers only */
     }
-    for (i = 0; i < bus_n_ids; ++i) {
-        if ((fr->can_id & CAN_SFF_MASK) == bus_ids[i]) {
+    for (i = 0; i < b->n_ids; ++i) {
+        if ((fr->can_id & CAN_SFF_MASK) == b->ids[i]) {
             return 1;
         }
     }
@@ -366,7 +363,7 @@ int bus_read(bus_t *b, struct can_frame *fr)
             b->undecodable++;
             continue;
         }
-        if (!wanted(fr)) {
+        if (!wanted(b, fr)) {
             b->other_ids++; /* this program's own frames among them (multicast loops back) */
             continue;
         }

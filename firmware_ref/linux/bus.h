@@ -27,12 +27,15 @@ typedef struct {
     int udp;                 /* 0: SocketCAN, 1: udp_multicast */
     uint32_t group_be;       /* udp: the group and port (network byte order) */
     uint16_t port_be;
+    const uint32_t *ids;     /* the standard identifiers the controller reads */
+    size_t n_ids;
     uint32_t undecodable;    /* udp: datagrams not in python-can's layout (ignored) */
     uint32_t other_ids;      /* udp: frames with an identifier the controller does not read */
     uint32_t left_at_stop;   /* udp: frames the controller reads, still queued when it stopped */
 } bus_t;
 
-/** Open `name` (see above): 0; on failure print why on stderr and return -2 for a malformed
+/** Open `name` (see above; `ids`, kept by reference, are the standard identifiers to read): 0;
+ *  on failure print why on stderr and return -2 for a malformed
  *  name (a bad argument), -1 otherwise (no such interface, no permission, not a namespace). */
 int bus_open(bus_t *b, const char *name, const uint32_t *ids, size_t n_ids);
 
