@@ -40,7 +40,7 @@ def _running(run_dir: Path, cycles: int) -> bool:
     try:
         a = np.load(path, mmap_mode="r")
         return int(np.count_nonzero((a["valid"] == 1) & (a["state"] == 1))) >= cycles
-    except (ValueError, OSError):
+    except (ValueError, OSError, EOFError):   # EOFError: the file exists, its header not yet
         return False
 
 

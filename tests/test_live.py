@@ -31,6 +31,11 @@ def _write(views, i, state, y, y_ref, t_ref):
 def test_record_tail_returns_each_complete_record_once_in_order(tmp_path):
     tail = RecordTail(tmp_path / "control.npy")
     assert tail.poll() is None  # no file yet
+    (tmp_path / "control.npy").write_bytes(b"")
+    assert tail.poll() is None  # created, its header not written yet (numpy: EOFError)
+    (tmp_path / "control.npy").write_bytes(b"\x93NUMPY\x01\x00")
+    assert tail.poll() is None  # half a header (numpy: ValueError)
+    (tmp_path / "control.npy").unlink()
     with MappedRecords(tmp_path / "control.npy", CONTROL_RECORD, 50) as rec:
         v = rec.views
         assert len(tail.poll()) == 0

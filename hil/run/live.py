@@ -64,8 +64,9 @@ class RecordTail:
             return True
         try:
             array = np.load(self.path, mmap_mode="r")
-        except (OSError, ValueError):
-            return False  # not there yet, or its header is being written
+        except (OSError, ValueError, EOFError):
+            # not there yet, or its header is being written (EOFError: created, still empty)
+            return False
         if array.dtype.names is None or "cycle" not in array.dtype.names or len(array) == 0:
             return False
         self._array = array
