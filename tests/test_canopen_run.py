@@ -47,10 +47,40 @@ def test_lockstep_tracking_within_10_percent_of_native(tmp_path, test):
     assert all(frames[k]["missed"] == 0 for k in ("encoder:TPDO1", "pressures:TPDO1"))
 
 
+#: A realtime run whose loop overran more than this share of its cycles ran on a machine that
+#: could not give a 1 ms loop its time (2784 of about 10,000 on one CI run; 0.2-0.4 % beside three
+#: CPU-bound processes on a 2-core machine).
+STARVED_OVERRUN_SHARE = 0.05
+
+
+def _skip_if_starved(res, run_dir) -> None:
+    """A run that never armed because a FAULT held from before arming, on a loop that overran more
+    than :data:`STARVED_OVERRUN_SHARE` of its cycles, measured nothing of the profile: skip,
+    with the numbers. Any other failure fails."""
+    if res.returncode == 0 or "FAULT before arming" not in res.stderr:
+        return
+    from hil.rt import jitter
+
+    try:
+        log = jitter.load(run_dir / "jitter.npy")
+    except (OSError, ValueError) as exc:
+        pytest.fail(f"the run failed and its jitter log is unreadable ({exc}): "
+                    + res.stderr[-2000:])
+    share = float(log["overrun"].sum()) / max(len(log), 1)
+    if share > STARVED_OVERRUN_SHARE:
+        pytest.skip(f"the machine starved the 1 ms loop: {int(log['overrun'].sum())} of "
+                    f"{len(log)} cycles overran ({share:.0%}), and a FAULT before arming held "
+                    "(" + res.stderr.strip().splitlines()[-1][:300] + ")")
+
+
 def test_realtime_rt_run_and_its_report(tmp_path):
     # --report-only: this test checks the realtime run and its report; tracking is judged on
     # the lockstep runs above (a loaded machine can trip the realtime loop: issue 10).
-    s = run_json(tmp_path, "rt", "--profile", "canopen", "--rt", "--duration", "3", "--report-only")
+    args = ("--profile", "canopen", "--rt", "--duration", "3", "--report-only")
+    res = hil("run", "--json", "--out", str(tmp_path / "rt"), *args)
+    _skip_if_starved(res, tmp_path / "rt")
+    assert res.returncode == 0, res.stderr[-3000:]
+    s = json.loads(res.stdout)
     c = s["control"]
     assert c["cycles"] >= 2900, c["cycles"]            # 3 s armed + arming, at 1 kHz
     assert c["canopen"]["startup_error"] is None

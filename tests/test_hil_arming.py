@@ -60,7 +60,11 @@ def test_fault_before_arming_ends_at_the_arm_timeout(tmp_path):
     assert not any(e["to"] == "RUN" for e in events)
     err = summary["error"] or ""
     assert "not armed within the arming timeout" in err and "FAULT before arming" in err
-    assert "BENCH_FAULT" in err
+    assert "BENCH_FAULT at 0.001 s: bench emergency frame (code 5)" in err
+    # what held the FAULT: the bench heartbeat, still reporting FAULT (every 0.1 s)
+    assert summary["supervisor"]["held_by"] == "BENCH_FAULT"
+    assert 0.19 < summary["supervisor"]["held_s"] <= 0.301
+    assert "still FAULT, BENCH_FAULT last at" in err
     # Stopped by the timeout (simulated time just past 0.3 s), not by the hang guard.
     assert summary["state"] == "STOPPED"
     t_last = control["t"][-1]

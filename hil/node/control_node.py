@@ -505,7 +505,15 @@ class ControlNode:
     def _never_armed_reason(self) -> str:
         sup = self.supervisor
         if sup.state == State.FAULT:
-            return f"FAULT before arming ({sup.fault.name})"
+            began = sup.events[-1]
+            text = (f"FAULT before arming ({sup.fault.name} at "
+                    f"{began.time_s - self.t0_ns * 1e-9:.3f} s: {began.reason})")
+            if sup.held_by != FaultCode.NONE:
+                text += (f"; still FAULT, {sup.held_by.name} last at "
+                         f"{(sup.held_ns - self.t0_ns) * 1e-9:.3f} s")
+                if sup.config.recovery == "auto":
+                    text += f" (recovery auto needs {sup.config.auto_rearm_s:g} s all healthy)"
+            return text
         return "no plausible sensor frames" if self.options.arm else "arming not requested (--arm)"
 
     def _plausible(self, y: float, p1: float, p2: float) -> bool:

@@ -142,6 +142,9 @@ class Supervisor:
         fault: the latest :class:`FaultCode` (NONE when never faulted).
         events: list of :class:`Event` (appended on transitions only).
         active: True while RUN (the control law's output may be applied).
+        held_by, held_ns: in FAULT, the last trigger that was unhealthy (and so restarted the
+            ``auto_rearm_s`` wait) and its cycle's time (ns); NONE / -1 when none since the
+            FAULT. Says why a FAULT did not recover (the first event says why it began).
     """
 
     def __init__(self, config: WatchdogConfig | None = None):
@@ -159,6 +162,8 @@ class Supervisor:
         self.active = False
         self._healthy_since_ns = -1
         self.consecutive_misses = 0
+        self.held_by = FaultCode.NONE
+        self.held_ns = -1
 
     # -- transitions ------------------------------------------------------------------------
     def _go(self, new: State, now_ns: int, cycle: int, fault: FaultCode, detail: int,
@@ -187,7 +192,11 @@ class Supervisor:
         """Enter FAULT with ``code`` (from INIT or RUN). True if this call changed the state."""
         if self.state in (State.FAULT, State.STOPPED):
             self._healthy_since_ns = -1
+            self.held_by = code
+            self.held_ns = now_ns
             return False
+        self.held_by = FaultCode.NONE
+        self.held_ns = -1
         self.fault = code
         self.detail = int(detail) & 0xFFFF
         self._healthy_since_ns = -1
@@ -236,6 +245,9 @@ class Supervisor:
         if code:
             if self.state == State.RUN:
                 self.trip(code, now_ns, cycle, min(detail, 0xFFFF), _REASONS[code])
+            elif self.state == State.FAULT:
+                self.held_by = code
+                self.held_ns = now_ns
             self._healthy_since_ns = -1
             return False
         if self.state == State.FAULT and self._auto:
@@ -299,7 +311,9 @@ class Supervisor:
             d["clock_s"] = e.time_s
             d["time_s"] = e.time_s - origin_ns * 1e-9
             events.append(d)
-        return {"state": self.state.name, "fault": self.fault.name, "events": events}
+        held = {"held_by": self.held_by.name,
+                "held_s": (self.held_ns - origin_ns) * 1e-9 if self.held_ns >= 0 else None}
+        return {"state": self.state.name, "fault": self.fault.name, "events": events, **held}
 
 
 _REASONS = {
