@@ -118,8 +118,17 @@ def lockstep(tag, controller_argv):
             "wall_s": round(wall, 2)}
 
 
+def records(tag):
+    """Both controllers write the same record files and summary (hil control's flags)."""
+    return ["--signals", os.path.join(WORK, f"{tag}-control.npy"),
+            "--jitter", os.path.join(WORK, f"{tag}-jitter.npy"),
+            "--summary", os.path.join(WORK, f"{tag}-control.json")]
+
+
 out["firmware"] = lockstep("fw", [EXE, "--params", PARAMS, "-i", "udp_multicast", "--lockstep",
-                                  "--duration", str(SECONDS + 30), "--arm-timeout", "60"])
+                                  "--duration", str(SECONDS + 30), "--arm-timeout", "60",
+                                  *records("fw")])
 out["python"] = lockstep("py", [sys.executable, "-m", "hil", "control", *BUS, "--clock",
-                                "lockstep", "--test", "1", "--duration", str(SECONDS + 30)])
+                                "lockstep", "--test", "1", "--duration", str(SECONDS + 30),
+                                *records("py")])
 print(json.dumps(out))

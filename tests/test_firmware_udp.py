@@ -87,3 +87,43 @@ def test_lockstep_firmware_gives_the_bench_the_python_controllers_records(guest)
         if field in ("wall_ns", "_pad"):
             continue
         assert np.array_equal(a[field], b[field], equal_nan=True), field
+
+
+def test_lockstep_firmware_writes_the_python_controllers_records_and_summary(guest):
+    """--signals/--jitter/--summary: numpy reads the C program's files as exactly hil control's
+    layouts, every deterministic field equal to the Python controller's in the same lockstep run,
+    and its summary has the same events and frame counts."""
+    from hil.node.control_node import CONTROL_RECORD
+    from hil.rt import jitter
+
+    _, work = guest
+    steps = int(SECONDS * 1000)
+    for name, dtype in (("control", CONTROL_RECORD), ("jitter", jitter.RECORD)):
+        raw = {tag: np.load(work / f"{tag}-{name}.npy", mmap_mode="r") for tag in ("fw", "py")}
+        assert raw["fw"].dtype == raw["py"].dtype == dtype, name
+        a, b = (load_records(work / f"{tag}-{name}.npy", dtype) for tag in ("fw", "py"))
+        assert len(a) >= steps, (name, len(a))
+        n = min(len(a), len(b))
+        skip = {"wall_ns", "_pad", "compute_ns", "send_ns", "wake_ns"} if name == "jitter" \
+            else {"wall_ns", "_pad"}
+        for field in dtype.names:
+            if field in skip:
+                continue
+            assert np.array_equal(a[field][:n], b[field][:n], equal_nan=True), (name, field)
+    sig = load_records(work / "fw-control.npy", CONTROL_RECORD)
+    run = sig["state"] == 1
+    assert run.sum() >= steps - 100 and np.ptp(sig["y_meas"][run]) > 0.03
+    fw, py = (json.loads((work / f"{tag}-control.json").read_text()) for tag in ("fw", "py"))
+    assert fw["program"] == "hilfw-controller" and fw["error"] is None
+    assert fw["supervisor"]["events_unrecorded"] == 0
+    keys = ("cycle", "from", "to", "fault", "detail", "time_s")
+    assert [{k: e[k] for k in keys} for e in fw["supervisor"]["events"]] == \
+        [{k: e[k] for k in keys} for e in py["supervisor"]["events"]]
+    assert [e["to"] for e in fw["supervisor"]["events"]] == ["RUN", "STOPPED"]
+    for frame in ("EncoderPosition", "ChamberPressures", "BenchHeartbeat"):
+        for key in ("accepted", "lost", "bad_crc", "stale"):
+            assert fw["frames"][frame][key] == py["frames"][frame][key], (frame, key)
+    assert fw["rejects_by_reason"] == {k: v for k, v in py["rejects_by_reason"].items()
+                                       if k != "error_frames"}
+    assert fw["last_command_v"] == 0.0 and fw["last_enable"] == 0
+    assert fw["cycles"] == fw["frames"]["ChamberPressures"]["accepted"]

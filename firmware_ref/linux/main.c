@@ -39,6 +39,7 @@
 #include "hilfw/node.h"
 #include "bus.h"
 #include "params.h"
+#include "records.h"
 
 static volatile sig_atomic_t stop_requested;
 
@@ -62,6 +63,9 @@ typedef struct {
     double fresh_wait_us; /* realtime: wait this long after the tick for this period's frames */
     double lockstep_spin_us; /* lockstep: busy-wait this long for the bench's frame, then poll */
     int verbose;          /* a status line per second of wall time, and every state change */
+    const char *signals;  /* control.npy (hil control's --signals), or NULL */
+    const char *jitter;   /* jitter.npy (hil control's --jitter), or NULL */
+    const char *summary;  /* the node's summary as JSON (hil control's --summary), or NULL */
 } options_t;
 
 static void usage(FILE *out)
@@ -88,6 +92,10 @@ static void usage(FILE *out)
             "                        frames (default 50; -1: no phase lock)\n"
             "      --fresh-wait-us US  realtime: wait up to US after a tick for that period's\n"
             "                        frames before computing on older ones (default 400; 0: off)\n"
+            "      --signals FILE    per-cycle controller records, the .npy of `hil control\n"
+            "                        --signals` (memory-mapped: complete up to a kill)\n"
+            "      --jitter FILE     per-cycle timing records, the .npy of `hil control --jitter`\n"
+            "      --summary FILE    at the end: counters, state events, error, as JSON\n"
             "      --replay CSV      offline: rows t,y,p1,p2 -> u per row on stdout; no CAN\n"
             "  -q, --quiet           no summary on stderr\n"
             "  -v, --verbose         state changes and a status line every second on stderr\n"
@@ -105,6 +113,8 @@ static int parse_args(int argc, char **argv, options_t *o)
         {"phase-us", required_argument, NULL, 'P'}, {"fresh-wait-us", required_argument, NULL, 'W'},
         {"verbose", no_argument, NULL, 'v'},
         {"lockstep-spin-us", required_argument, NULL, 'S'},
+        {"signals", required_argument, NULL, 'G'}, {"jitter", required_argument, NULL, 'J'},
+        {"summary", required_argument, NULL, 'Y'},
         {"help", no_argument, NULL, 'h'},          {NULL, 0, NULL, 0}};
     int ch;
     char *end;
@@ -168,6 +178,9 @@ static int parse_args(int argc, char **argv, options_t *o)
                 return -1;
             }
             break;
+        case 'G': o->signals = optarg; break;
+        case 'J': o->jitter = optarg; break;
+        case 'Y': o->summary = optarg; break;
         case 'q': o->quiet = 1; break;
         case 'v': o->verbose = 1; break;
         case 'h': usage(stdout); exit(0);
@@ -226,6 +239,14 @@ static int64_t mono_ns(void)
     return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
 }
 
+/* One supervisor transition, as hil.rt.states.Event. */
+typedef struct {
+    int64_t t_ns, cycle;
+    uint8_t old, new_state, fault;
+    uint16_t detail;
+} event_t;
+#define MAX_EVENTS 4096
+
 typedef struct {
     bus_t bus;
     int64_t spin_ns;         /* lockstep: busy-wait this long for the bench's frame, then poll */
@@ -241,6 +262,14 @@ typedef struct {
     int64_t start_timeout_ns; /* lockstep: wall time to wait for the bench's first frame */
     uint32_t skipped_ticks;   /* realtime: ticks skipped after overruns */
     uint8_t flags;            /* heartbeat flags */
+    /* what --signals/--jitter/--summary write */
+    npy_ring signals, jitter;
+    int64_t enc_rx_ns;        /* CLOCK_MONOTONIC receive time of the newest accepted encoder frame */
+    uint32_t commands_sent;
+    double last_u;
+    uint8_t last_enable;
+    event_t events[MAX_EVENTS];
+    uint32_t n_events, events_unrecorded, events_seen;
 } ctl_t;
 
 static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
@@ -250,10 +279,39 @@ static void send_frame(ctl_t *c, uint32_t id, const uint8_t data[8])
     }
 }
 
+/* The supervisor's transitions since the last look, into the event list (the supervisor keeps
+ * only the count and the latest; a call per frame handled and per cycle sees each one, as no
+ * single call makes two). */
+static void note_events(ctl_t *c)
+{
+    const hilfw_supervisor *s = &c->node.sup;
+    if (s->n_events == c->events_seen) {
+        return;
+    }
+    if (s->n_events - c->events_seen > 1) {
+        c->events_unrecorded += s->n_events - c->events_seen - 1;
+    }
+    c->events_seen = s->n_events;
+    if (c->n_events < MAX_EVENTS) {
+        event_t *e = &c->events[c->n_events++];
+        e->t_ns = s->last_event_ns;
+        e->cycle = s->last_event_cycle;
+        e->old = (uint8_t)s->last_old;
+        e->new_state = (uint8_t)s->last_new;
+        e->fault = s->last_new == HILFW_STATE_FAULT ? (uint8_t)s->fault : 0u;
+        e->detail = s->last_new == HILFW_STATE_FAULT ? s->detail : 0u;
+    } else {
+        c->events_unrecorded++;
+    }
+}
+
 static void send_command(ctl_t *c, hilfw_real u, uint8_t enable, uint8_t echo)
 {
     hilfw_valve_command m;
     uint8_t d[8];
+    c->commands_sent++;
+    c->last_u = (double)u;
+    c->last_enable = enable;
     m.voltage = u;
     m.enable = enable;
     m.encoder_counter_echo = echo;
@@ -307,6 +365,7 @@ static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t
                                      (m.status & HILFW_STATUS_NO_COMMAND) ? -1
                                                                           : (int)m.applied_echo,
                                      (int64_t)rx_us * 1000);
+            c->enc_rx_ns = (int64_t)rx_us * 1000;
         }
     } else if (id == HILFW_ID_CHAMBER_PRESSURES) {
         const hilfw_rx_reason r = hilfw_guard_check(&c->prs, fr->data, fr->can_dlc, flags, rx_us);
@@ -338,6 +397,7 @@ static void handle(ctl_t *c, const struct can_frame *fr, int64_t now_ns, int64_t
     } else {
         c->unknown++;
     }
+    note_events(c);
 }
 
 static void drain(ctl_t *c, int64_t now_ns, int64_t cycle)
@@ -541,6 +601,194 @@ static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t
                      : t0 - ((t0 - now + period_ns - 1) / period_ns) * period_ns;
 }
 
+/* One cycle's records (ControlNode._loop's rec and jitter.record; lockstep times are the
+ * simulated clock's, as in Python). */
+static void record_cycle(ctl_t *c, int64_t cycle, int64_t tick, int64_t planned_ns,
+                         int64_t woke_ns, int64_t compute_ns, int64_t send_ns, uint8_t fresh,
+                         int64_t skipped, int late, int64_t t0_ns, int lockstep)
+{
+    const hilfw_node *n = &c->node;
+    const hilfw_controller *k = &n->ctl;
+    const int16_t counter = c->enc.synced ? (int16_t)c->enc.last : (int16_t)-1;
+    if (c->signals.map != NULL) {
+        control_record r;
+        r.cycle = cycle;
+        r.t = (double)(planned_ns - t0_ns) * 1e-9;
+        r.t_ref = n->t_ref;
+        r.wall_ns = woke_ns;
+        r.y_meas = n->y;
+        r.p1 = n->p1;
+        r.p2 = n->p2;
+        r.y_est = (double)k->y_est;
+        r.v_est = (double)k->v_est;
+        r.a_est = (double)k->a_est;
+        r.y_ref = (double)k->y_ref;
+        r.v_ref = (double)k->v_ref;
+        r.a_ref = (double)k->a_ref;
+        r.u = (double)n->u;
+        r.encoder_counter = counter;
+        r.fresh = fresh;
+        r.state = (uint8_t)n->sup.state;
+        npy_ring_put_control(&c->signals, &r);
+    }
+    if (c->jitter.map != NULL) {
+        jitter_record j;
+        const int64_t steps = n->enc_step >= 0 ? n->now_step - n->enc_step : -1;
+        j.cycle = cycle;
+        j.tick = tick;
+        j.planned_ns = planned_ns;
+        j.wake_ns = woke_ns;
+        j.compute_ns = compute_ns;
+        j.send_ns = send_ns;
+        j.sample_age_ns = lockstep ? 0 : (c->enc_rx_ns >= 0 ? woke_ns - c->enc_rx_ns : -1);
+        j.encoder_counter = counter;
+        j.skipped = (uint16_t)(skipped < 65535 ? skipped : 65535);
+        j.overrun = late ? 1u : 0u;
+        j.state = (uint8_t)n->sup.state;
+        j.extra_periods = (uint8_t)(k->has_pred && k->pred.extra_periods >= 0 &&
+                                            k->pred.extra_periods < 256
+                                        ? k->pred.extra_periods : (k->has_pred ? 255 : 0));
+        j.sample_steps = (int16_t)(steps >= -32768 && steps <= 32767 ? steps : -1);
+        j.horizon_us = k->has_pred && n->sup.active ? (int32_t)((double)k->horizon * 1e6) : -1;
+        npy_ring_put_jitter(&c->jitter, &j);
+    }
+}
+
+/* ---- the summary (--summary) ---------------------------------------------------------------- */
+
+static const char *const STATE_NAMES[] = {"INIT", "RUN", "FAULT", "STOPPED"};
+/* hil.rt.states.FaultCode names, by code */
+static const char *const FAULT_NAMES[] = {
+    "NONE", "ENCODER_TIMEOUT", "POSITION_IMPLAUSIBLE", "PRESSURE_IMPLAUSIBLE", "DEADLINE_MISSES",
+    "BENCH_FAULT", "NONFINITE_OUTPUT", "PRESSURE_TIMEOUT", "VALVE_COMMAND_TIMEOUT", "SOFT_LIMIT",
+    "OPERATOR_STOP", "HEARTBEAT_LOST", "TRACKING_ERROR"};
+/* hil.can.guard.REASONS */
+static const char *const REASON_NAMES[HILFW_RX_N_REASONS] = {
+    "accepted", "wrong_length", "bad_crc", "repeated", "stale", "late", "remote", "fd",
+    "extended_id"};
+
+static const char *state_name(unsigned s)
+{
+    return s < 4 ? STATE_NAMES[s] : "?";
+}
+
+static const char *fault_name(unsigned f)
+{
+    return f < sizeof FAULT_NAMES / sizeof FAULT_NAMES[0] ? FAULT_NAMES[f] : "?";
+}
+
+/* A JSON number, or null for NaN/inf (JSON has neither). */
+static void json_number(FILE *f, double x)
+{
+    if (x == x && x - x == 0.0) {
+        fprintf(f, "%.17g", x);
+    } else {
+        fputs("null", f);
+    }
+}
+
+/* A JSON string of plain text (quotes and backslashes escaped, control characters dropped). */
+static void json_string(FILE *f, const char *text)
+{
+    fputc('"', f);
+    for (; *text; ++text) {
+        if (*text == '"' || *text == '\\') {
+            fputc('\\', f);
+        }
+        if ((unsigned char)*text >= 0x20) {
+            fputc(*text, f);
+        }
+    }
+    fputc('"', f);
+}
+
+static void json_guard(FILE *f, const char *name, const hilfw_guard *g, int last)
+{
+    int i;
+    fprintf(f, "    \"%s\": {", name);
+    for (i = 0; i < HILFW_RX_N_REASONS; ++i) {
+        fprintf(f, "\"%s\": %u, ", REASON_NAMES[i], g->counts[i]);
+    }
+    fprintf(f, "\"lost\": %u}%s\n", g->lost, last ? "" : ",");
+}
+
+/* The node's summary in the shape of `hil control --summary` (ControlNode.summary) where the
+ * program has the same quantity; "timing" is left to the reader of jitter.npy (hil run adds it:
+ * hil.firmware.program). Event times: time_s from the loop's start (t0_ns), clock_s on the
+ * loop's clock. */
+static int write_summary(const options_t *o, const ctl_t *c, int64_t cycles, int64_t t0_ns,
+                         const char *error)
+{
+    FILE *f = fopen(o->summary, "w");
+    uint32_t i;
+    int r;
+    if (f == NULL) {
+        fprintf(stderr, "%s: cannot write the summary: %s\n", o->summary, strerror(errno));
+        return -1;
+    }
+    fprintf(f, "{\n  \"program\": \"hilfw-controller\",\n  \"interface\": ");
+    json_string(f, o->interface);
+    fprintf(f, ",\n  \"cycles\": %lld,\n  \"clock\": \"%s\",\n  \"state\": \"%s\",\n",
+            (long long)cycles, o->lockstep ? "lockstep" : "realtime",
+            state_name((unsigned)c->node.sup.state));
+    fprintf(f, "  \"supervisor\": {\"state\": \"%s\", \"fault\": \"%s\", "
+               "\"events_unrecorded\": %u, \"events\": [",
+            state_name((unsigned)c->node.sup.state), fault_name((unsigned)c->node.sup.fault),
+            c->events_unrecorded);
+    for (i = 0; i < c->n_events; ++i) {
+        const event_t *e = &c->events[i];
+        const char *reason = e->new_state == HILFW_STATE_FAULT ? fault_name(e->fault)
+                             : e->new_state == HILFW_STATE_STOPPED ? "stopped"
+                             : e->old == HILFW_STATE_INIT ? "armed after plausible sensor frames"
+                             : c->node.sup.config.auto_recovery ? "automatic re-arm"
+                                                                : "re-armed by the operator";
+        fprintf(f, "%s\n    {\"time_s\": ", i ? "," : "");
+        json_number(f, (double)(e->t_ns - t0_ns) * 1e-9);
+        fprintf(f, ", \"clock_s\": ");
+        json_number(f, (double)e->t_ns * 1e-9);
+        fprintf(f, ", \"cycle\": %lld, \"from\": \"%s\", \"to\": \"%s\", \"fault\": \"%s\", "
+                   "\"detail\": %u, \"reason\": \"%s\"}",
+                (long long)e->cycle, state_name(e->old), state_name(e->new_state),
+                fault_name(e->fault), (unsigned)e->detail, reason);
+    }
+    fprintf(f, "]},\n  \"frames\": {\n");
+    json_guard(f, "EncoderPosition", &c->enc, 0);
+    json_guard(f, "ChamberPressures", &c->prs, 0);
+    json_guard(f, "BenchHeartbeat", &c->hb, 0);
+    json_guard(f, "BenchEmergency", &c->em, 0);
+    json_guard(f, "Accelerometer", &c->acc, 1);
+    fprintf(f, "  },\n  \"rejects_by_reason\": {");
+    for (i = 1; i < HILFW_RX_N_REASONS; ++i) {
+        fprintf(f, "\"%s\": %u, ", REASON_NAMES[i],
+                c->enc.counts[i] + c->prs.counts[i] + c->hb.counts[i] + c->em.counts[i] +
+                    c->acc.counts[i]);
+    }
+    fprintf(f, "\"unknown_id\": %u},\n", c->unknown);
+    fprintf(f, "  \"bus_io\": {\"reader\": \"%s\", \"undecodable\": %u, \"other_ids\": %u, "
+               "\"left_at_stop\": %u, \"send_errors\": %u},\n",
+            c->bus.udp ? "udp_multicast (hilfw-controller)" : "socketcan raw (hilfw-controller)",
+            c->bus.undecodable, c->bus.other_ids, c->bus.left_at_stop, c->send_errors);
+    fprintf(f, "  \"commands_sent\": %u,\n  \"last_command_v\": ", c->commands_sent);
+    json_number(f, c->last_u);
+    fprintf(f, ",\n  \"last_enable\": %u,\n  \"bench_heartbeats\": %u,\n"
+               "  \"lockstep_stalls\": %u,\n  \"skipped_ticks\": %u,\n  \"late_cycles\": %u,\n"
+               "  \"controller_faults\": %u,\n  \"error\": ",
+            (unsigned)c->last_enable, c->hb.counts[0], c->stalls, c->skipped_ticks,
+            c->late_cycles, c->node.ctl.fault_count);
+    if (error != NULL) {
+        json_string(f, error);
+    } else {
+        fputs("null", f);
+    }
+    fputs("\n}\n", f);
+    r = ferror(f);
+    if (fclose(f) != 0 || r) {
+        fprintf(stderr, "%s: cannot write the summary: %s\n", o->summary, strerror(errno));
+        return -1;
+    }
+    return 0;
+}
+
 static int run_can(const options_t *o, hilfw_params *p)
 {
     static ctl_t c; /* one instance; static keeps it off the stack and zeroed */
@@ -556,6 +804,16 @@ static int run_can(const options_t *o, hilfw_params *p)
     const int64_t fresh_wait_ns = (int64_t)(o->fresh_wait_us * 1e3);
     int status = 0;
     uint8_t enc_echo = 0;
+    char error[256] = "";
+    /* the record rings' capacity, as ControlNode._capacity: the run, the arming and 10 s */
+    const int64_t capacity = (int64_t)(((o->duration_s > 0.0 ? o->duration_s : 590.0) +
+                                        o->arm_timeout_s + 10.0) / p->period) + 16;
+    c.enc_rx_ns = -1;
+    if ((o->signals != NULL && npy_ring_open(&c.signals, o->signals, "control", capacity) != 0) ||
+        (o->jitter != NULL && npy_ring_open(&c.jitter, o->jitter, "jitter", capacity) != 0)) {
+        npy_ring_close(&c.signals);
+        return 1;
+    }
     {
         /* the frames the controller reads (the kernel filter on SocketCAN) */
         static const uint32_t ids[] = {HILFW_ID_ENCODER_POSITION, HILFW_ID_CHAMBER_PRESSURES,
@@ -563,6 +821,8 @@ static int run_can(const options_t *o, hilfw_params *p)
                                        HILFW_ID_ACCELEROMETER};
         const int opened = bus_open(&c.bus, o->interface, ids, sizeof ids / sizeof ids[0]);
         if (opened != 0) {
+            npy_ring_close(&c.signals);
+            npy_ring_close(&c.jitter);
             return opened == -2 ? 2 : 1;
         }
     }
@@ -610,7 +870,9 @@ static int run_can(const options_t *o, hilfw_params *p)
     heartbeat(&c, t0, 1, flags);
     next = ns_ts(t0);
     while (!stop_requested) {
-        int64_t sent;
+        int64_t sent, woke, c0;
+        int64_t skipped = 0;
+        uint8_t fresh;
         if (o->lockstep) {
             const int advance = wait_lockstep(&c, (tick + 1) * period_ns, cycle);
             if (stop_requested) {
@@ -618,13 +880,14 @@ static int run_can(const options_t *o, hilfw_params *p)
             }
             if (advance < 0) {
                 if (c.last_prs_raw < 0) {
-                    fprintf(stderr, "lockstep: no ChamberPressures frame within %.3g s of start: "
-                                    "is `hil bench --clock lockstep` running? (stopping)\n",
-                            o->arm_timeout_s);
+                    snprintf(error, sizeof error, "lockstep: no ChamberPressures frame within "
+                             "%.3g s of start: is `hil bench --clock lockstep` running?",
+                             o->arm_timeout_s);
                 } else {
-                    fprintf(stderr, "lockstep: no ChamberPressures frame for %d s: the bench "
-                                    "stopped (stopping)\n", 2 * MAX_STALLS);
+                    snprintf(error, sizeof error, "lockstep: no ChamberPressures frame for %d s: "
+                             "the bench stopped", 2 * MAX_STALLS);
                 }
+                fprintf(stderr, "%s (stopping)\n", error);
                 status = 1;
                 break;
             }
@@ -633,21 +896,25 @@ static int run_can(const options_t *o, hilfw_params *p)
                 continue;
             }
             tick += advance;
+            skipped = advance - 1;
             wake = tick * period_ns;
+            woke = wake;
         } else {
             /* next tick; after an overrun of a whole period or more, skip to the latest tick
              * already due (RealtimeClock.wait): no burst of catch-up cycles */
             int64_t due = ts_ns(&next) + period_ns;
             const int64_t now = mono_ns();
             if (now >= due + period_ns) {
-                const int64_t skipped = (now - due) / period_ns;
+                skipped = (now - due) / period_ns;
                 due += skipped * period_ns;
                 c.skipped_ticks += (uint32_t)skipped;
             }
+            tick += 1 + skipped;
             next = ns_ts(due);
             while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR &&
                    !stop_requested) {
             }
+            woke = mono_ns();
             /* decisions on the planned tick, as ControlNode: a late wake-up must not stretch a
              * timeout */
             wake = ts_ns(&next);
@@ -659,25 +926,28 @@ static int run_can(const options_t *o, hilfw_params *p)
         if (c.enc.synced) {
             enc_echo = c.enc.last;
         }
+        fresh = c.node.enc_new ? 1u : 0u;
+        c0 = mono_ns();
         if (!o->lockstep) {
-            hilfw_node_set_wall(&c.node, mono_ns());
+            hilfw_node_set_wall(&c.node, c0);
         }
         hilfw_node_cycle(&c.node, wake, cycle);
         send_command(&c, c.node.u, c.node.enable, enc_echo);
+        sent = mono_ns();
         if (first_arm_ns < 0 && c.node.arm_ns >= 0) {
             first_arm_ns = c.node.arm_ns;
         }
-        if (!o->lockstep) {
-            const int64_t planned = ts_ns(&next);
-            sent = mono_ns();
-            if (sent > planned + period_ns) {
-                c.late_cycles++;
-                hilfw_node_deadline(&c.node, wake, cycle, true);
-            } else {
-                hilfw_node_deadline(&c.node, wake, cycle, false);
+        {
+            const int late = !o->lockstep && sent > wake + period_ns;
+            if (!o->lockstep) {
+                c.late_cycles += late ? 1u : 0u;
+                hilfw_node_deadline(&c.node, wake, cycle, late != 0);
             }
+            note_events(&c);
+            heartbeat(&c, wake, 0, flags);
+            record_cycle(&c, cycle, tick, wake, woke, sent - c0, o->lockstep ? woke : sent,
+                         fresh, skipped, late, t0, o->lockstep);
         }
-        heartbeat(&c, wake, 0, flags);
         if (o->verbose) {
             const int64_t wall = mono_ns();
             if ((int)c.node.sup.state != last_state || wall - last_status_ns >= 1000000000) {
@@ -693,10 +963,16 @@ static int run_can(const options_t *o, hilfw_params *p)
         cycle++;
         if (first_arm_ns < 0 && wake - t0 > arm_timeout_ns) {
             /* never armed: still in INIT, or in FAULT from INIT (e.g. deadline misses) */
-            fprintf(stderr, "not armed within %.3g s: %s\n", o->arm_timeout_s,
-                    o->arm == 0 ? "arming not requested"
-                    : c.node.sup.state == HILFW_STATE_FAULT ? "FAULT before arming"
-                                                             : "no plausible sensor frames");
+            if (c.node.sup.state == HILFW_STATE_FAULT && o->arm != 0) {
+                snprintf(error, sizeof error, "not armed within the arming timeout (%g s): FAULT "
+                         "before arming (%s)", o->arm_timeout_s,
+                         fault_name((unsigned)c.node.sup.fault));
+            } else {
+                snprintf(error, sizeof error, "not armed within the arming timeout (%g s): %s",
+                         o->arm_timeout_s, o->arm == 0 ? "arming not requested"
+                                                       : "no plausible sensor frames");
+            }
+            fprintf(stderr, "%s\n", error);
             status = o->arm == 0 ? 0 : 1;
             break;
         }
@@ -706,8 +982,11 @@ static int run_can(const options_t *o, hilfw_params *p)
         }
     }
     hilfw_sup_stop(&c.node.sup, wake, cycle);
+    note_events(&c);
     send_command(&c, HILFW_R(0.0), 0u, enc_echo);
     heartbeat(&c, wake, 1, flags);
+    npy_ring_close(&c.signals);
+    npy_ring_close(&c.jitter);
     if (!o->quiet) {
         fprintf(stderr,
                 "cycles %lld, state %d, last fault %d (detail %u), faults %u, late cycles %u, "
@@ -727,6 +1006,9 @@ static int run_can(const options_t *o, hilfw_params *p)
                 c.bus.undecodable, c.bus.other_ids, c.bus.left_at_stop);
     }
     bus_close(&c.bus);
+    if (o->summary != NULL && write_summary(o, &c, cycle, t0, error[0] ? error : NULL) != 0) {
+        status = 1;
+    }
     return status;
 }
 
