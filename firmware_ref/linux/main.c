@@ -604,8 +604,8 @@ static int64_t phase_lock(ctl_t *c, int64_t period_ns, int64_t phase_ns, int64_t
 /* One cycle's records (ControlNode._loop's rec and jitter.record; lockstep times are the
  * simulated clock's, as in Python). */
 static void record_cycle(ctl_t *c, int64_t cycle, int64_t tick, int64_t planned_ns,
-                         int64_t woke_ns, int64_t compute_ns, int64_t send_ns, uint8_t fresh,
-                         int64_t skipped, int late, int64_t t0_ns, int lockstep)
+                         int64_t woke_ns, int64_t rx_done_ns, int64_t compute_ns, int64_t send_ns,
+                         uint8_t fresh, int64_t skipped, int late, int64_t t0_ns, int lockstep)
 {
     const hilfw_node *n = &c->node;
     const hilfw_controller *k = &n->ctl;
@@ -615,7 +615,7 @@ static void record_cycle(ctl_t *c, int64_t cycle, int64_t tick, int64_t planned_
         r.cycle = cycle;
         r.t = (double)(planned_ns - t0_ns) * 1e-9;
         r.t_ref = n->t_ref;
-        r.wall_ns = woke_ns;
+        r.wall_ns = rx_done_ns; /* CLOCK_MONOTONIC: the analysis matches it to the bench's */
         r.y_meas = n->y;
         r.p1 = n->p1;
         r.p2 = n->p2;
@@ -640,7 +640,7 @@ static void record_cycle(ctl_t *c, int64_t cycle, int64_t tick, int64_t planned_
         j.wake_ns = woke_ns;
         j.compute_ns = compute_ns;
         j.send_ns = send_ns;
-        j.sample_age_ns = lockstep ? 0 : (c->enc_rx_ns >= 0 ? woke_ns - c->enc_rx_ns : -1);
+        j.sample_age_ns = lockstep ? 0 : (c->enc_rx_ns >= 0 ? rx_done_ns - c->enc_rx_ns : -1);
         j.encoder_counter = counter;
         j.skipped = (uint16_t)(skipped < 65535 ? skipped : 65535);
         j.overrun = late ? 1u : 0u;
@@ -870,7 +870,7 @@ static int run_can(const options_t *o, hilfw_params *p)
     heartbeat(&c, t0, 1, flags);
     next = ns_ts(t0);
     while (!stop_requested) {
-        int64_t sent, woke, c0;
+        int64_t sent, woke, c0, rx_done;
         int64_t skipped = 0;
         uint8_t fresh;
         if (o->lockstep) {
@@ -927,7 +927,8 @@ static int run_can(const options_t *o, hilfw_params *p)
             enc_echo = c.enc.last;
         }
         fresh = c.node.enc_new ? 1u : 0u;
-        c0 = mono_ns();
+        rx_done = mono_ns();
+        c0 = rx_done;
         if (!o->lockstep) {
             hilfw_node_set_wall(&c.node, c0);
         }
@@ -945,8 +946,8 @@ static int run_can(const options_t *o, hilfw_params *p)
             }
             note_events(&c);
             heartbeat(&c, wake, 0, flags);
-            record_cycle(&c, cycle, tick, wake, woke, sent - c0, o->lockstep ? woke : sent,
-                         fresh, skipped, late, t0, o->lockstep);
+            record_cycle(&c, cycle, tick, wake, woke, rx_done, sent - c0,
+                         o->lockstep ? woke : sent, fresh, skipped, late, t0, o->lockstep);
         }
         if (o->verbose) {
             const int64_t wall = mono_ns();

@@ -22,20 +22,11 @@ def command() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the built paths as JSON.")
 def build_cmd(as_json: bool) -> None:
     """Build libhilfw.so, libhilfw_f32.so and hilfw-controller (make -C firmware_ref)."""
-    import subprocess
-
-    from hil.errors import UserInputError
-    from hil.firmware import build, controller_binary
-    from hil.paths import FIRMWARE
+    from hil.firmware import build
+    from hil.firmware.library import build_program
 
     paths = {p: str(build(p, force=False)) for p in ("double", "single")}
-    from hil.firmware.library import build_dir
-    proc = subprocess.run(["make", "-C", str(FIRMWARE), "linux", f"B={build_dir()}"],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise UserInputError(f"make -C {FIRMWARE} linux failed:\n{proc.stdout[-2000:]}"
-                             f"{proc.stderr[-2000:]}")
-    paths["linux"] = str(controller_binary())
+    paths["linux"] = str(build_program())
     if as_json:
         click.echo(json.dumps(paths, indent=2))
     else:

@@ -120,9 +120,9 @@ def timing_lines(t: dict | None, bench_interval: dict | None, base: dict | None,
               "for runs of 15 s or more (the bench's compiled plant, 1 s more start-up; the "
               "host's speed varies), 2-2.5x for shorter ones, about as much with HIL_JIT=on "
               "(the controller's loops too); beside two CPU-bound processes 1.1-1.6x (python -m "
-              "benchmarks lockstep; docs/hil.md). The C firmware's program as the controller "
-              "runs about 1.5x faster (hil attach; docs/firmware.md). The frame log is written "
-              "in bulk during a lockstep run.")
+              "benchmarks lockstep; docs/hil.md). With --firmware-node (the controller's loop "
+              "in C) about 1.5x faster: 4-7x quietly. The frame log is written in bulk during a "
+              "lockstep run.")
 @click.option("--scenario", multiple=True, help="Fault scenario for the bench (repeatable).")
 @click.option("--fault", multiple=True, help="One fault for the bench (repeatable), e.g. "
               '"drop,frame=EncoderPosition,start_s=2,duration_s=0.01".')
@@ -145,6 +145,12 @@ def timing_lines(t: dict | None, bench_interval: dict | None, base: dict | None,
 @click.option("--firmware", is_flag=True, help="Controller node with the C firmware's control "
               "step (hil.firmware.FirmwareController, built with make -C firmware_ref shared "
               "when missing); exit 2 before anything starts if it cannot be built.")
+@click.option("--firmware-node", is_flag=True, help="The controller node is the C firmware's "
+              "Linux program (firmware_ref/build/hilfw-controller, built when missing or stale) "
+              "instead of `hil control`: the same node, supervisor and law (bit-identical "
+              "commands in lockstep), writing the same control.npy, jitter.npy and "
+              "control.json; its loop out of Python. Native profile, on udp_multicast or "
+              "SocketCAN (docs/firmware.md).")
 @profile_options
 @click.option("--max-error", "max_error_mm", type=click.FloatRange(min=0.0, min_open=True,
               max=10.0), default=None, metavar="MM", help="Pass criterion: max tracking error "
@@ -167,8 +173,8 @@ def timing_lines(t: dict | None, bench_interval: dict | None, base: dict | None,
               "verdict).")
 def command(test, diff, duration, bus, clock, scenario, fault, out, force, log_format, csv, rt,
             run_config, controller_config, bench_config, seed, model_pairs, model_bench,
-            firmware, profile, network, max_error_mm, allow_faults, report_only, live_url,
-            live_allow_remote, bus_only, as_json):
+            firmware, firmware_node, profile, network, max_error_mm, allow_faults, report_only,
+            live_url, live_allow_remote, bus_only, as_json):
     """Run the bench simulator and the 1 ms controller as two processes on a CAN bus.
 
     Starts both, waits for both heartbeats (run.toml [run] heartbeat_wait_s after both nodes
@@ -201,10 +207,11 @@ def command(test, diff, duration, bus, clock, scenario, fault, out, force, log_f
         from hil.run.busonly import keep_bus
 
         raise SystemExit(keep_bus(bus, out, force, log_format))
-    validate_inputs(test=test, diff=diff, scenarios=scenario, faults=fault, run_config=run_config,
-                    controller_config=controller_config, bench_config=bench_config,
-                    firmware=firmware, seed=seed, model_pairs=model_pairs, model_bench=model_bench,
-                    profile=profile, network=network)
+    inputs = validate_inputs(test=test, diff=diff, scenarios=scenario, faults=fault,
+                             run_config=run_config, controller_config=controller_config,
+                             bench_config=bench_config, firmware=firmware, seed=seed,
+                             model_pairs=model_pairs, model_bench=model_bench, profile=profile,
+                             network=network)
     folders.choose(out, force)  # an unusable --out is bad input before anything starts
     live = LiveStream.inherited()
     if live is None and live_url is not None:
@@ -225,7 +232,8 @@ def command(test, diff, duration, bus, clock, scenario, fault, out, force, log_f
                          bus_kwargs=bus.can_kwargs(), seed=seed, model_pairs=model_pairs,
                          model_bench=model_bench, profile=profile, network=network, force=force,
                          max_error_mm=max_error_mm, allow_faults=allow_faults,
-                         report_only=report_only, live=live)
+                         report_only=report_only, live=live, firmware_node=firmware_node,
+                         inputs=inputs)
     except RunInterrupted as exc:
         click.echo(f"INTERRUPTED: {exc}", err=True)
         raise SystemExit(EXIT_INTERRUPTED) from None

@@ -24,7 +24,8 @@ from typing import Any, Callable, Sequence
 from hil.errors import UserInputError
 from hil.paths import FIRMWARE, SOURCE_ROOT, firmware_build_dir
 
-__all__ = ["PRECISIONS", "SIGNATURES", "library_path", "build", "load", "c_call"]
+__all__ = ["PRECISIONS", "SIGNATURES", "library_path", "build", "build_program", "load",
+           "c_call"]
 
 #: precision name -> shared library file name under firmware_ref/build/
 PRECISIONS = {"double": "libhilfw.so", "single": "libhilfw_f32.so"}
@@ -56,16 +57,17 @@ def build_dir() -> Path:
 _SHIPPED = FIRMWARE.resolve()
 
 
-def _sources() -> list[Path]:
-    return [p for sub in ("src", "include") for p in (FIRMWARE / sub).rglob("*")
+def _sources(program: bool = False) -> list[Path]:
+    subs = ("src", "include", "linux") if program else ("src", "include")
+    return [p for sub in subs for p in (FIRMWARE / sub).rglob("*")
             if p.suffix in (".c", ".h")] + [FIRMWARE / "Makefile"]
 
 
-def _stale(lib: Path) -> bool:
-    if not lib.exists():
+def _stale(artifact: Path, program: bool = False) -> bool:
+    if not artifact.exists():
         return True
-    built = lib.stat().st_mtime
-    return any(p.stat().st_mtime > built for p in _sources() if p.exists())
+    built = artifact.stat().st_mtime
+    return any(p.stat().st_mtime > built for p in _sources(program) if p.exists())
 
 
 def build(precision: str = "double", force: bool = False) -> Path:
@@ -77,33 +79,43 @@ def build(precision: str = "double", force: bool = False) -> Path:
     Raises:
         UserInputError: no ``make`` or C compiler, or the build failed (its output is included).
     """
-    lib = library_path(precision)
-    if not force and not _stale(lib):
-        return lib
+    return _make("shared", library_path(precision), force)
+
+
+def build_program(force: bool = False) -> Path:
+    """Build ``hilfw-controller`` (``make -C firmware_ref linux``) if it is missing or older than
+    its sources (the Linux program's included); return its path. Same lock and errors as
+    :func:`build`."""
+    return _make("linux", build_dir() / "hilfw-controller", force)
+
+
+def _make(target: str, artifact: Path, force: bool) -> Path:
+    program = target == "linux"
+    if not force and not _stale(artifact, program):
+        return artifact
     if not (FIRMWARE / "Makefile").exists():
         raise UserInputError(f"{FIRMWARE}: firmware sources not found (no Makefile)")
     make = shutil.which("make")
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if make is None or cc is None:
         raise UserInputError(
-            f"{lib} is missing and cannot be built here: need `make` and a C compiler "
+            f"{artifact} is missing and cannot be built here: need `make` and a C compiler "
             f"(Debian/Ubuntu: apt-get install build-essential), or build it elsewhere with "
-            f"`make -C {FIRMWARE} shared`")
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    with open(lib.parent / ".lock", "w") as lock:
+            f"`make -C {FIRMWARE} {target}`")
+    artifact.parent.mkdir(parents=True, exist_ok=True)
+    with open(artifact.parent / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            if force or _stale(lib):
-                proc = subprocess.run([make, "-C", str(FIRMWARE), "shared", f"B={lib.parent}"],
-                                      capture_output=True,
-                                      text=True)
+            if force or _stale(artifact, program):
+                proc = subprocess.run([make, "-C", str(FIRMWARE), target,
+                                       f"B={artifact.parent}"], capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise UserInputError(
-                        f"building {lib} failed (make -C {FIRMWARE} shared, exit "
+                        f"building {artifact} failed (make -C {FIRMWARE} {target}, exit "
                         f"{proc.returncode}):\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}")
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
-    return lib
+    return artifact
 
 
 def load(precision: str = "double", build_if_needed: bool = True) -> ctypes.CDLL:

@@ -489,7 +489,8 @@ class BatchNotifier:
     :meth:`hold` (a lockstep run, once both nodes are up): on a 2-core machine both lockstep
     nodes keep a core busy, so every batch the listeners take stalls one of them; held, the
     frames stay queued in the socket (kernel memory, nothing copied) and are handed over only
-    when the queue is half full (checked every ``interval_s``), at :meth:`release` or at
+    when the queue is half full (checked every ``held_check_s``: the check's own wake-ups
+    preempt a node too, 500 a second at ``interval_s``), at :meth:`release` or at
     :meth:`stop`; with ``idle_s`` also once nothing new came for that long (the nodes
     stopped), with ``max_hold_s`` once that long passed since the last batch. Their kernel
     receive timestamps are kept either way. Where the queue's fill is not known (not
@@ -514,6 +515,7 @@ class BatchNotifier:
         self.exception: BaseException | None = None
         self.held_batches = 0
         self._held = False
+        self._held_check_s = interval_s
         self._max_hold_ns = 0           # 0: no limit
         self._idle_ns = 0               # 0: not read when idle
         self._last_batch_ns = 0
@@ -527,10 +529,13 @@ class BatchNotifier:
         for listener in self.listeners:
             listener.on_message_received(msg)
 
-    def hold(self, max_hold_s: float | None = None, idle_s: float | None = None) -> bool:
+    def hold(self, max_hold_s: float | None = None, idle_s: float | None = None,
+             held_check_s: float = 0.1) -> bool:
         """Leave frames queued until the socket's queue is half full, or (``idle_s``, s) nothing
         new came for that long, or (``max_hold_s``, s) that long after the last batch (see
-        above); True if the queue's fill is known, so that it holds."""
+        above), looking every ``held_check_s`` (s; a lockstep run queues at most about 12 MB/s,
+        a 64 MiB buffer's half in 2.7 s); True if the queue's fill is known, so that it holds."""
+        self._held_check_s = max(float(held_check_s), self.interval_s)
         self._max_hold_ns = int(max_hold_s * 1e9) if max_hold_s else 0
         self._idle_ns = int(idle_s * 1e9) if idle_s else 0
         self._held = self._reader.queue() is not None
@@ -566,7 +571,7 @@ class BatchNotifier:
                 if self._due():
                     self._last_batch_ns = time.monotonic_ns()
                     read(handle, 0)
-                time.sleep(interval)
+                time.sleep(self._held_check_s if self._held else interval)
             read(handle, 0)   # what came until the stop
         except Exception as exc:  # noqa: BLE001 - handed to the listeners, as can.Notifier does
             self.exception = exc

@@ -84,7 +84,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
             model_pairs=(), model_bench=None, profile: str = "native",
             network: Path | None = None, force: bool = False,
             max_error_mm: float | None = None, allow_faults: bool = False,
-            report_only: bool = False, live=None, status=None) -> RunResult:
+            report_only: bool = False, live=None, status=None,
+            firmware_node: bool = False, inputs=None) -> RunResult:
     """Run bench + controller on one bus and return the summary (see the module docstring).
 
     Args:
@@ -102,6 +103,10 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         report_only: judge only the run's own health (node failures), not the pass criteria.
         live: a :class:`hil.run.live.LiveStream` the signals go to while the run goes, or None.
         status: a :class:`hil.run.live.StatusLine` (None: one on stderr).
+        firmware_node: the controller node is the C firmware's program ``hilfw-controller``
+            (:mod:`hil.firmware.program`; built when missing or stale), not ``hil control``.
+        inputs: what :func:`hil.run.nodes.validate_inputs` returned for these same arguments
+            (the command validated them before anything started), or None: validated here.
         (the others: the flags of ``hil run``.)
 
     Returns:
@@ -118,7 +123,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     from hil.criteria import limits as verdict_limits
     from hil.run import folders
 
-    settings, bench_params, controller, scenario = validate_inputs(
+    settings, bench_params, controller, scenario = inputs or validate_inputs(
         test=test, diff=diff, scenarios=scenarios, faults=faults, run_config=run_config,
         controller_config=controller_config, bench_config=bench_config, firmware=firmware,
         seed=seed, model_pairs=model_pairs, model_bench=model_bench,
@@ -134,6 +139,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
     if plan.needs_netns:
         raise UserInputError("internal: the run command must re-execute itself in a namespace")
     duration = scenario.duration if duration is None else check_duration(duration)
+    program = _controller_program(plan, profile, firmware) if firmware_node else None
     run_dir = folders.choose(out_dir, force)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     # The frame logger's bus first: an interface that cannot be opened leaves no run folder.
@@ -153,7 +159,8 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         shutil.copytree(net.source.parent, run_dir / "canopen", dirs_exist_ok=True)
     diff_name = diff or getattr(getattr(controller, "differentiator", None), "name", None) \
         or "(config)"
-    record = {"test": test, "diff": diff_name, "firmware": firmware, "duration_s": duration,
+    record = {"test": test, "diff": diff_name, "firmware": firmware,
+              "firmware_node": str(program) if program else None, "duration_s": duration,
               "clock": clock, "profile": profile,
               "scenarios": list(scenarios), "faults": list(faults), "rt": rt,
               "bench": bench_params.source, "seed": seed, "model": mismatch,
@@ -194,7 +201,22 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                 if profile != "native":
                     for args in (bench_args, control_args):
                         args.update(profile=profile, network=network)
-                nodes.start_processes(run_dir, bench_args, control_args)
+                control_argv = None
+                if program is not None:
+                    from hil.firmware import write_params
+                    from hil.firmware.program import program_argv
+                    from hil.run.nodes import control_options
+
+                    params = write_params(run_dir / "hilfw-params.txt", controller,
+                                          settings.watchdog_with(recovery),
+                                          control_options(settings))
+                    control_argv = program_argv(program, params, plan, clock, duration, run_dir,
+                                                control_options(settings), rt)
+                    echo("controller node: " + " ".join(control_argv))
+                nodes.start_processes(run_dir, bench_args, control_args, control_argv)
+            # matplotlib's import (about 1 s) for the run's plot, while the nodes start up
+            # (their imports, not this process, hold the launcher here)
+            threading.Thread(target=_import_pyplot, name="import-pyplot", daemon=True).start()
             _wait_heartbeats(hb, nodes, stop_requested, run_dir, settings.run.heartbeat_wait_s)
             echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
                  f"{duration:g} s ({clock} clock)")
@@ -207,7 +229,7 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                 baseline = start_baseline(duration)
             limit = duration * (1.0 if clock == "realtime" else 50.0) + 60.0
             problem = _wait_controller(nodes, limit, run_dir, scenario.criteria_start, echo,
-                                       stop_requested, live, status)
+                                       stop_requested, live, status, clock == "lockstep")
             if problem:
                 record["problem"] = problem
                 # Let the survivor's own watchdog act (and be logged) before it is stopped.
@@ -224,6 +246,10 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
             record["frame_log_reordered"] = logger.reordered
             record["frame_log_late"] = logger.late
             log_bus.shutdown()
+        if program is not None:
+            from hil.firmware.program import complete_summary
+
+            complete_summary(run_dir, controller.period)
         if log_format == "mf4":
             echo(f"writing {log_path.with_suffix('.mf4').name} (python-can's MF4Writer) from "
                  f"{log_path.name}")
@@ -234,6 +260,34 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
         summary["verdict"] = verdict.to_json()
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         return RunResult(run_dir, summary, verdict)
+
+
+def _import_pyplot() -> None:
+    """Import matplotlib's pyplot on the Agg backend (what :func:`hil.run.plots.plot_run` needs);
+    an import that fails is left for the plot to report."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
+    except Exception:  # noqa: BLE001 - the plot says what is wrong
+        pass
+
+
+def _controller_program(plan, profile: str, firmware: bool) -> Path:
+    """``hilfw-controller``, built if missing or stale, after checking that it can be this run's
+    controller node (raises UserInputError naming the flag that excludes it)."""
+    from hil.firmware.library import build_program
+    from hil.firmware.program import program_interface
+
+    if firmware:
+        raise UserInputError("--firmware-node and --firmware: the program is the C firmware "
+                             "already; give one of them")
+    if profile != "native":
+        raise UserInputError(f"--firmware-node: hilfw-controller speaks the native profile, "
+                             f"not --profile {profile}")
+    program_interface(plan)  # an interface it speaks
+    return build_program()
 
 
 def _verdict(summary: dict, limits, interrupted: bool, report_only: bool):
@@ -414,22 +468,32 @@ class Nodes:
         self._ready: list[int] = []  # read ends of the nodes' "imported" pipes
         self.imported: list[bool] = []
 
-    def start_processes(self, run_dir: Path, bench_args: dict, control_args: dict) -> None:
-        """``python -m hil bench`` and ``python -m hil control``; output in ``<kind>.out``.
+    def start_processes(self, run_dir: Path, bench_args: dict, control_args: dict,
+                        control_argv: list[str] | None = None) -> None:
+        """``python -m hil bench`` and ``python -m hil control`` (or ``control_argv``, a
+        program that imports nothing: counted as imported at once); output in ``<kind>.out``.
 
-        Each node gets the write end of a pipe (:data:`hil.procs.READY_FD_ENV`) on which it
-        says that it finished importing (:func:`hil.procs.signal_imported`).
+        Each Python node gets the write end of a pipe (:data:`hil.procs.READY_FD_ENV`) on which
+        it says that it finished importing (:func:`hil.procs.signal_imported`).
         """
         from hil.procs import READY_FD_ENV
 
         cwd, env = child_process()
         for kind, args in (("bench", bench_args), ("control", control_args)):
+            argv = control_argv if kind == "control" and control_argv else _node_argv(kind, args)
+            if argv is control_argv:
+                with open(run_dir / f"{kind}.out", "w") as out:
+                    self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=out,
+                                                       stderr=subprocess.STDOUT))
+                self._ready.append(-1)
+                self.imported.append(True)
+                continue
             r, w = os.pipe()
             os.set_blocking(r, False)
             try:
                 with open(run_dir / f"{kind}.out", "w") as out:  # the node's own messages
                     self.procs.append(subprocess.Popen(
-                        _node_argv(kind, args), cwd=cwd, env=dict(env, **{READY_FD_ENV: str(w)}),
+                        argv, cwd=cwd, env=dict(env, **{READY_FD_ENV: str(w)}),
                         stdout=out, stderr=subprocess.STDOUT, pass_fds=(w,)))
             except BaseException:
                 os.close(r)
@@ -592,7 +656,8 @@ def _wait_heartbeats(hb: HeartbeatListener, nodes: Nodes, stop_requested: thread
 
 
 def _wait_controller(nodes: Nodes, limit: float, run_dir: Path, criteria_start: float, echo,
-                     stop_requested: threading.Event, live=None, status=None) -> str | None:
+                     stop_requested: threading.Event, live=None, status=None,
+                     lockstep: bool = False) -> str | None:
     """Wait for the controller to finish its run (it stops itself), with a status line (state,
     time, tracking error, late cycles, faults) read from its mapped records, which also feed
     the ``--live`` stream.
@@ -602,6 +667,7 @@ def _wait_controller(nodes: Nodes, limit: float, run_dir: Path, criteria_start: 
         criteria_start: the scenario's (s): the status line's max error is taken from there.
         live: a :class:`hil.run.live.LiveStream`, or None.
         status: a :class:`hil.run.live.StatusLine`, or None for one on stderr.
+        lockstep: the nodes run in lockstep (without ``live``, the records are read less often).
 
     Returns:
         None, or why the wait ended early: a node that died, or the time limit.
@@ -613,6 +679,9 @@ def _wait_controller(nodes: Nodes, limit: float, run_dir: Path, criteria_start: 
     monitor = RunMonitor(run_dir, criteria_start)
     status = status or StatusLine()
     next_show = 0.0
+    # Lockstep without --live: a look every 0.25 s, as often as the line changes (each look
+    # preempts a node that keeps its core busy); otherwise every 50 ms for the live stream.
+    nap = 0.25 if live is None and lockstep else 0.05
     try:
         while nodes.alive("controller") and not stop_requested.is_set():
             if not nodes.alive("bench"):
@@ -621,7 +690,7 @@ def _wait_controller(nodes: Nodes, limit: float, run_dir: Path, criteria_start: 
             if time.monotonic() > deadline:
                 problem = "the controller did not stop in time"
                 break
-            time.sleep(0.05)
+            time.sleep(nap)
             new = monitor.poll()
             if live is not None:
                 live.send(new)

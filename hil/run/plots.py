@@ -22,7 +22,9 @@ def plot_run(run_dir: str | Path, title: str = "") -> Path:
     run_dir = Path(run_dir)
     c = load_records(run_dir / "control.npy", CONTROL_RECORD, "controller signal log")
     j = jitter.load(run_dir / "jitter.npy")
-    fig, ax = plt.subplots(5, 1, figsize=(9, 12), constrained_layout=True)
+    # fixed margins: the constrained layout engine took a second of the run's end
+    fig, ax = plt.subplots(5, 1, figsize=(9, 12))
+    fig.subplots_adjust(left=0.09, right=0.97, top=0.95, bottom=0.04, hspace=0.45)
     t = c["t"]
     ax[0].plot(t, c["y_ref"] * 1e3, label="reference")
     ax[0].plot(t, c["y_meas"] * 1e3, "--", label="measured")
