@@ -22,6 +22,8 @@ the Python one; ``plant_engine`` says which) and MIL with ``HIL_JIT=off`` (Pytho
 takes the compiled loops from the cache): ``native_jit_on``, ``mil_python_realtime_factor``.
 ``floor``: two processes exchanging a lockstep step's frames and computing nothing
 (:mod:`benchmarks.lockstep_floor`): the round trip no lockstep step can beat on this bus.
+``native_firmware_node``: ``hil run --firmware-node`` (the controller node is the C firmware's
+program), in the same rounds, right after the default run.
 ``firmware_node``: the bench started directly against the C firmware's program
 (``hilfw-controller -i udp_multicast --lockstep``) and, alternating, against ``hil control``
 (:mod:`benchmarks.lockstep_pair`): the controller's cycle out of Python, same records.
@@ -45,9 +47,11 @@ ROOT = Path(__file__).resolve().parent.parent
 _HB = re.compile(r"both heartbeats seen after ([0-9.]+) s")
 
 
-def _lockstep_run(out: Path, seconds: float, profile: str, jit: str = "auto") -> dict:
+def _lockstep_run(out: Path, seconds: float, profile: str, jit: str = "auto",
+                  extra: tuple = ()) -> dict:
     argv = [sys.executable, "-m", "hil", "run", "--clock", "lockstep", "--test", "1",
-            "--duration", str(seconds), "--report-only", "--out", str(out), "--force", "--json"]
+            "--duration", str(seconds), "--report-only", "--out", str(out), "--force", "--json",
+            *extra]
     if profile != "native":
         argv += ["--profile", profile]
     t0 = time.monotonic()
@@ -226,11 +230,13 @@ def run(quick: bool = False) -> dict:
                  "baseline": "MIL closed loop of the same scenario (hil simulate's "
                              "run_scenario), in the same rounds",
                  "loadavg": [os.getloadavg()[0]]}
-    native, canopen, mil, native_jit, mil_py, floor = [], [], [], [], [], []
+    native, canopen, mil, native_jit, mil_py, floor, fw_node = [], [], [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             mil.append(_mil(seconds))
             native.append(_lockstep_run(Path(tmp) / f"native-{r}", seconds, "native"))
+            fw_node.append(_lockstep_run(Path(tmp) / f"native-fw-{r}", seconds, "native",
+                                         extra=("--firmware-node",)))
             canopen.append(_lockstep_run(Path(tmp) / f"canopen-{r}", seconds, "canopen"))
             mil_py.append(_mil(seconds, "off"))
             native_jit.append(_lockstep_run(Path(tmp) / f"native-jit-{r}", seconds, "native",
@@ -238,7 +244,7 @@ def run(quick: bool = False) -> dict:
             floor.append(_floor(int(seconds * 1000)))
     out["loadavg"].append(os.getloadavg()[0])
     out["runs"] = {"native": native, "canopen": canopen, "mil": mil, "native_jit_on": native_jit,
-                   "mil_python": mil_py, "floor": floor}
+                   "mil_python": mil_py, "floor": floor, "native_firmware_node": fw_node}
     mil_f = _median(mil, "realtime_factor")
     out["mil_realtime_factor"] = mil_f
     out["mil_python_realtime_factor"] = _median(mil_py, "realtime_factor")
@@ -258,7 +264,8 @@ def run(quick: bool = False) -> dict:
                     "note": "two processes exchanging one lockstep step's frames (2 out, 1 "
                             "back) with the nodes' reader and spin, computing nothing, with a "
                             "frame logger reading beside them"}
-    for name, rows in (("native", native), ("canopen", canopen)):
+    for name, rows in (("native", native), ("canopen", canopen),
+                       ("native_firmware_node", fw_node)):
         f = _median(rows, "realtime_factor")
         out[name] = {"realtime_factor": f, "startup_s": _median(rows, "startup_s"),
                      "step_us_p50": _median(rows, "step_us_p50"),
@@ -267,6 +274,9 @@ def run(quick: bool = False) -> dict:
                      "heartbeats_after_s": _median(rows, "heartbeats_after_s"),
                      "total_s": _median(rows, "total_s"),
                      "lockstep_over_mil": round(f / mil_f, 3) if f and mil_f else None}
+    f_fw, f_def = out["native_firmware_node"]["realtime_factor"], out["native"]["realtime_factor"]
+    out["native_firmware_node"]["over_default"] = round(f_fw / f_def, 3) if f_fw and f_def \
+        else None
     out["firmware_node"] = _pair(seconds, rounds + 1)   # its runs are short: one round more
     out["target_realtime_factor"] = 5.0
     return out
