@@ -115,3 +115,47 @@ def test_hil_mode_refuses_a_mil_delay_before_any_run(tmp_path):
     assert res.returncode == 2, res.stderr
     assert "mil.delay_periods" in res.stderr and str(spec) in res.stderr
     assert not (tmp_path / "o" / "hil").exists()
+
+
+def test_firmware_node_hil_sweep_gives_the_python_nodes_rows(tmp_path):
+    """--firmware-node: the same two points through `hil run --firmware-node`: every criterion
+    equal to the Python controller node's rows (bit-identical commands in lockstep)."""
+    import shutil
+
+    plan = buses.select_bus()
+    if plan.single_process or (plan.needs_netns and not buses.netns_available()[0]):
+        pytest.skip(f"a lockstep hil run needs a bus shared between processes: {plan.describe()}")
+    if shutil.which("make") is None or shutil.which("cc") is None:
+        pytest.skip("needs make and a C compiler")
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.format(configs=ROOT / "configs"))
+    rows = {}
+    for tag, extra in (("python", []), ("program", ["--firmware-node"])):
+        res = _hil("sweep", str(spec), "--mode", "hil", "--workers", "2", "--no-progress",
+                   "--no-plot", "--json", "--out", str(tmp_path / tag), *extra)
+        assert res.returncode == 0, res.stderr[-3000:]
+        rows[tag] = json.loads((tmp_path / tag / "results.json").read_text())
+    assert len(rows["program"]) == 2
+    for p, q in zip(rows["program"], rows["python"]):
+        assert p["hash"] == q["hash"]       # the node's language is not a setting of the point
+        for name in BOUNDS:
+            assert p[name] == q[name], name
+        run = json.loads((tmp_path / "program" / "hil" / p["hash"] / "run" / "summary.json")
+                         .read_text())
+        assert run["control"]["program"] == "hilfw-controller"
+
+
+@pytest.mark.parametrize("change, extra, words", [
+    ('differentiator = "st"', ["--mode", "hil"], "differentiator 'st', which hilfw-controller "
+                                                "does not take"),
+    ('differentiator = "n2od"', [], "--firmware-node is for --mode hil"),
+])
+def test_firmware_node_refusals_before_any_run(tmp_path, change, extra, words):
+    spec = tmp_path / "f.toml"
+    spec.write_text(SPEC.format(configs=ROOT / "configs").replace('differentiator = "n2od"',
+                                                                  change))
+    res = _hil("sweep", str(spec), "--firmware-node", "--serial", "--out", str(tmp_path / "o"),
+               *extra)
+    assert res.returncode == 2, res.stderr
+    assert words in res.stderr
+    assert not (tmp_path / "o" / "hil").exists()

@@ -27,6 +27,9 @@ _ADDRESS = re.compile(r"^(tcp|tls|inproc|ucx|ws|wss)://[^\s]+$")
 @click.option("--mode", type=click.Choice(["mil", "hil"]), default=None,
               help="mil: batched model in the loop; hil: each point a lockstep `hil run` through "
                    "the real CAN path [default: the spec's [sweep] mode, else mil]")
+@click.option("--firmware-node", is_flag=True, help="--mode hil: each run's controller node is "
+              "the C firmware's program (`hil run --firmware-node`: the same numbers in "
+              "lockstep, about 1.5x faster; differentiators n2od, 2od, levant)")
 @click.option("--no-plot", is_flag=True, help="skip the PNGs")
 @click.option("--no-progress", is_flag=True, help="no progress bar")
 @click.option("--max-failed", type=click.IntRange(min=0), default=None, metavar="N",
@@ -34,8 +37,8 @@ _ADDRESS = re.compile(r"^(tcp|tls|inproc|ucx|ws|wss)://[^\s]+$")
                    "the spec's [verdict] bounds [default: no gate, a sweep maps where they hold]")
 @click.option("--json", "as_json", is_flag=True, help="print the summary (with the verdict) as "
               "JSON")
-def command(spec_path, out, scheduler, workers, serial, batch_size, mode, no_plot, no_progress,
-            max_failed, as_json):
+def command(spec_path, out, scheduler, workers, serial, batch_size, mode, firmware_node, no_plot,
+            no_progress, max_failed, as_json):
     """Run a sweep: the Cartesian product of the spec's axes, each point a closed-loop MIL run.
 
     The spec (TOML, docs/sweep.md) names the base configs, the axes (lists, grids, random or
@@ -70,6 +73,16 @@ def command(spec_path, out, scheduler, workers, serial, batch_size, mode, no_plo
         raise UserInputError(f"--scheduler {scheduler!r}: expected an address such as "
                              "tcp://HOST:8786")
     spec = load_spec(spec_path, mode)
+    if firmware_node:
+        if spec.mode != "hil":
+            raise UserInputError("--firmware-node is for --mode hil (a MIL point runs no "
+                                 "controller node)")
+        from hil.sweep.hilpoint import check_firmware_node
+
+        check_firmware_node(spec.points, spec_path)
+        from hil.firmware.library import build_program
+
+        build_program()  # once here, not in every point's run
     if spec.mode == "hil" and not serial and scheduler is None and workers > 1:
         from hil.can import buses
 
@@ -84,7 +97,8 @@ def command(spec_path, out, scheduler, workers, serial, batch_size, mode, no_plo
     folder = output_folder(out, f"sweep/{spec.name}")
     (folder / "spec.toml").write_text(open(spec_path, encoding="utf-8").read())
     executor = "serial" if serial else (scheduler or "local")
-    run = run_sweep(spec, folder, executor, workers, batch_size, progress=not no_progress)
+    run = run_sweep(spec, folder, executor, workers, batch_size, progress=not no_progress,
+                    firmware_node=firmware_node)
     summary = write_outputs(spec, run, folder, plots=not no_plot)
     verdict = sweep_verdict(summary, max_failed)
     summary["sweep_verdict"] = verdict.to_json()  # "verdict" holds the spec's bounds

@@ -71,12 +71,14 @@ def plan_tasks(points: list, batch_size: int | None = None) -> list[list]:
     return tasks
 
 
-def run_hil_task(items: list, folder: str) -> list[dict]:
+def run_hil_task(items: list, folder: str, firmware_node: bool = False) -> list[dict]:
     """Run one ``--mode hil`` task: each ``(hash, Point, controller mapping)`` a lockstep `hil
-    run` in ``folder/<hash>/`` (:func:`hil.sweep.hilpoint.run_hil_point`)."""
+    run` in ``folder/<hash>/`` (:func:`hil.sweep.hilpoint.run_hil_point`), with the C
+    firmware's program as the controller node if ``firmware_node``."""
     from hil.sweep.hilpoint import run_hil_point
 
-    return [run_hil_point(h, p, ctl, str(Path(folder) / h)) for h, p, ctl in items]
+    return [run_hil_point(h, p, ctl, str(Path(folder) / h), firmware_node)
+            for h, p, ctl in items]
 
 
 def _on_worker() -> bool:
@@ -161,7 +163,7 @@ def _read_point(out: Path, sp, verdict: dict) -> dict | None:
 
 def run_sweep(spec, out: str | Path, executor: str = "local", workers: int = 2,
               batch_size: int | None = None, progress: bool = True,
-              on_task_done=None) -> SweepRun:
+              on_task_done=None, firmware_node: bool = False) -> SweepRun:
     """Run the points of ``spec`` not yet in ``out`` and return every point's row.
 
     Args:
@@ -174,6 +176,8 @@ def run_sweep(spec, out: str | Path, executor: str = "local", workers: int = 2,
         progress: a tqdm progress bar with ETA on stderr.
         on_task_done: optional callable ``(client_or_None, n_tasks_done)`` after each task (tests
             use it to kill a worker mid-sweep).
+        firmware_node: ``--mode hil`` runs with ``hil run --firmware-node`` (the same numbers in
+            lockstep, faster; :func:`hil.sweep.hilpoint.check_firmware_node` checks the points).
 
     Returns:
         A :class:`SweepRun`.
@@ -207,7 +211,7 @@ def run_sweep(spec, out: str | Path, executor: str = "local", workers: int = 2,
     if hil:
         fn = run_hil_task
         args_of = lambda task: ([(sp.hash, sp.point, sp.controller_data) for sp in task],  # noqa: E731
-                                str((out / "hil").resolve()))
+                                str((out / "hil").resolve()), firmware_node)
     bar = tqdm(total=len(unique), unit="pt", desc=f"sweep {spec.name}", file=sys.stderr,
                disable=not progress, dynamic_ncols=True)
 

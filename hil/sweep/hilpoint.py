@@ -37,7 +37,8 @@ import numpy as np
 
 from hil.config import ConfigError
 
-__all__ = ["check_hil_point", "run_hil_point", "bench_mapping", "toml_text", "hil_criteria"]
+__all__ = ["check_hil_point", "check_firmware_node", "run_hil_point", "bench_mapping",
+           "toml_text", "hil_criteria"]
 
 #: Longest a lockstep point may take (start-up of three processes on a loaded machine included).
 HIL_POINT_TIMEOUT_S = 600.0
@@ -200,8 +201,31 @@ def hil_criteria(run_dir: Path, criteria_start: float, lead: float, period: floa
     return crit
 
 
-def run_hil_point(h: str, point, controller_data: dict, folder: str) -> dict:
-    """Run one point as a lockstep `hil run` (see the module docstring); the result dict."""
+def check_firmware_node(points, source) -> None:
+    """``--firmware-node``: every point's differentiator must be one the C program's settings
+    file takes (the registry entry's ``linux`` hook; n2od, 2od, levant).
+
+    Raises:
+        UserInputError: naming the spec file (``source``), the first point whose differentiator
+            it does not take, and that differentiator.
+    """
+    from hil.differentiators import REGISTRY
+    from hil.errors import UserInputError
+
+    takes = sorted(n for n, e in REGISTRY.items() if e.linux is not None)
+    for sp in points:
+        name = sp.point.differentiator_name
+        entry = REGISTRY.get(name)
+        if entry is None or entry.linux is None:
+            raise UserInputError(f"{source}: --firmware-node: point {sp.index} has "
+                                 f"differentiator {name!r}, which hilfw-controller does not "
+                                 f"take (it takes {', '.join(takes)})")
+
+
+def run_hil_point(h: str, point, controller_data: dict, folder: str,
+                  firmware_node: bool = False) -> dict:
+    """Run one point as a lockstep `hil run` (see the module docstring), with
+    ``--firmware-node`` if asked; the result dict."""
     t0 = time.perf_counter()
     folder = Path(folder)
     bench_file, ctl_file = write_point_configs(point, controller_data, folder)
@@ -210,7 +234,7 @@ def run_hil_point(h: str, point, controller_data: dict, folder: str) -> dict:
     argv = [sys.executable, "-m", "hil", "run", "--clock", "lockstep", "--bench", str(bench_file),
             "--controller-config", str(ctl_file), "--diff", point.differentiator_name,
             "--test", scen.name, "--duration", repr(point.run_duration), "--out", str(run_dir),
-            "--force", "--json", "--report-only"]
+            "--force", "--json", "--report-only"] + (["--firmware-node"] if firmware_node else [])
     from hil.paths import ROOT
 
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
