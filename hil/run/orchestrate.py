@@ -214,9 +214,12 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                                                 control_options(settings), rt)
                     echo("controller node: " + " ".join(control_argv))
                 nodes.start_processes(run_dir, bench_args, control_args, control_argv)
-            # matplotlib's import (about 1 s) for the run's plot, while the nodes start up
-            # (their imports, not this process, hold the launcher here)
-            threading.Thread(target=_import_pyplot, name="import-pyplot", daemon=True).start()
+            if not plan.single_process:
+                # matplotlib's import (about 1 s) for the run's plot, while the node processes
+                # start up (their imports hold the launcher here). Not beside in-process nodes:
+                # the import would hold their GIL.
+                threading.Thread(target=_import_pyplot, name="import-pyplot",
+                                 daemon=True).start()
             _wait_heartbeats(hb, nodes, stop_requested, run_dir, settings.run.heartbeat_wait_s)
             echo(f"both heartbeats seen after {time.monotonic() - t_start:.2f} s: running "
                  f"{duration:g} s ({clock} clock)")
