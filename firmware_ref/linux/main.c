@@ -264,7 +264,7 @@ typedef struct {
     uint8_t flags;            /* heartbeat flags */
     /* what --signals/--jitter/--summary write */
     npy_ring signals, jitter;
-    int64_t enc_rx_ns;        /* CLOCK_MONOTONIC receive time of the newest accepted encoder frame */
+    int64_t enc_rx_ns;        /* CLOCK_MONOTONIC receive time of the newest encoder frame */
     uint32_t commands_sent;
     double last_u;
     uint8_t last_enable;
@@ -649,7 +649,9 @@ static void record_cycle(ctl_t *c, int64_t cycle, int64_t tick, int64_t planned_
                                             k->pred.extra_periods < 256
                                         ? k->pred.extra_periods : (k->has_pred ? 255 : 0));
         j.sample_steps = (int16_t)(steps >= -32768 && steps <= 32767 ? steps : -1);
-        j.horizon_us = k->has_pred && n->sup.active ? (int32_t)((double)k->horizon * 1e6) : -1;
+        /* the law ran this cycle (t_ref not NaN), as ControlNode's `active` */
+        j.horizon_us = k->has_pred && n->t_ref == n->t_ref ? (int32_t)((double)k->horizon * 1e6)
+                                                           : -1;
         npy_ring_put_jitter(&c->jitter, &j);
     }
 }
