@@ -117,10 +117,10 @@ def timing_lines(t: dict | None, bench_interval: dict | None, base: dict | None,
               "clock: the bench advances one period per valve command (one bench -> "
               "controller -> bench round trip per step), deterministic (bit-identical records "
               "run to run), as fast as the two processes go: on 2 idle cores 2-5x real time "
-              "for runs of 15 s or more (medians 2.1-4.2x in benchmarks of one day: the "
+              "for runs of 15 s or more (medians 2.1-5.4x in benchmarks of one day: the "
               "host's speed varies; the bench's compiled plant, 1 s more start-up), 2-2.5x "
               "for shorter ones; beside two CPU-bound processes 1.1-1.8x. With --firmware-node "
-              "(the controller's loop in C) 6.5x quietly, 2.5x beside two CPU-bound processes "
+              "(the controller's loop in C) 6.5-6.8x quietly, 2.5x beside two CPU-bound processes "
               "(python -m benchmarks lockstep; docs/hil.md). The frame log is written in bulk "
               "during a lockstep run.")
 @click.option("--scenario", multiple=True, help="Fault scenario for the bench (repeatable).")
