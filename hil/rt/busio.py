@@ -533,8 +533,9 @@ class BatchNotifier:
              held_check_s: float = 0.1) -> bool:
         """Leave frames queued until the socket's queue is half full, or (``idle_s``, s) nothing
         new came for that long, or (``max_hold_s``, s) that long after the last batch (see
-        above), looking every ``held_check_s`` (s; a lockstep run queues at most about 12 MB/s,
-        a 64 MiB buffer's half in 2.7 s); True if the queue's fill is known, so that it holds."""
+        above), looking every ``held_check_s`` (s; half of a 64 MiB buffer is about 80,000
+        frames, 4 s of a lockstep run at 7x real time); True if the queue's fill is known, so
+        that it holds."""
         self._held_check_s = max(float(held_check_s), self.interval_s)
         self._max_hold_ns = int(max_hold_s * 1e9) if max_hold_s else 0
         self._idle_ns = int(idle_s * 1e9) if idle_s else 0
