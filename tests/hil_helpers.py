@@ -1,7 +1,22 @@
 """Helpers shared by several test files (importable because pytest puts tests/ on sys.path)."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_hil_command(*args, timeout=600) -> subprocess.CompletedProcess:
+    """``python -m hil ARGS`` from the checkout, output captured, outside any namespace the test
+    runner is in (``HIL_NETNS`` dropped: the command makes its own)."""
+    env = dict(os.environ)
+    env.pop("HIL_NETNS", None)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
 
 
 def run_bench_and_controller(bench, node, *buses) -> dict:

@@ -4,22 +4,11 @@ profile's tracking, in lockstep and in real time, and `hil report` on its folder
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
+from hil_helpers import run_hil_command as hil
 
 pytestmark = pytest.mark.slow
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def hil(*args, timeout=600):
-    env = dict(os.environ)
-    env.pop("HIL_NETNS", None)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT, env=env)
 
 
 def run_json(tmp_path, name, *args):

@@ -9,11 +9,10 @@ exclude it exit 2 before anything starts.
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from hil_helpers import run_hil_command as hil
 
 from hil.can.buses import netns_available
 from hil.node.control_node import CONTROL_RECORD
@@ -23,16 +22,7 @@ from hil.rt.mapped import load_records
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc") is None,
                                  reason="needs make and a C compiler")]
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAULT = "drop,frame=EncoderPosition,start_s=1.2,duration_s=0.01"
-
-
-def hil(*args, timeout=600):
-    env = dict(os.environ)
-    env.pop("HIL_NETNS", None)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT, env=env)
 
 
 def _netns():

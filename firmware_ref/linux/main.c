@@ -807,9 +807,11 @@ static int run_can(const options_t *o, hilfw_params *p)
     int status = 0;
     uint8_t enc_echo = 0;
     char error[256] = "";
-    /* the record rings' capacity, as ControlNode._capacity: the run, the arming and 10 s */
-    const int64_t capacity = (int64_t)(((o->duration_s > 0.0 ? o->duration_s : 590.0) +
-                                        o->arm_timeout_s + 10.0) / p->period) + 16;
+    /* the record rings' capacity, as ControlNode._capacity: the run, the arming and 10 s (600 s
+     * without a duration) */
+    const int64_t capacity = (int64_t)((o->duration_s > 0.0
+                                            ? o->duration_s + o->arm_timeout_s + 10.0
+                                            : 600.0) / p->period) + 16;
     c.enc_rx_ns = -1;
     if ((o->signals != NULL && npy_ring_open(&c.signals, o->signals, "control", capacity) != 0) ||
         (o->jitter != NULL && npy_ring_open(&c.jitter, o->jitter, "jitter", capacity) != 0)) {

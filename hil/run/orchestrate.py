@@ -207,11 +207,11 @@ def run_hil(*, test: str | None = None, diff: str | None = None, duration: float
                     from hil.firmware.program import program_argv
                     from hil.run.nodes import control_options
 
+                    options = control_options(settings)
                     params = write_params(run_dir / "hilfw-params.txt", controller,
-                                          settings.watchdog_with(recovery),
-                                          control_options(settings))
+                                          settings.watchdog_with(recovery), options)
                     control_argv = program_argv(program, params, plan, clock, duration, run_dir,
-                                                control_options(settings), rt)
+                                                options, rt)
                     echo("controller node: " + " ".join(control_argv))
                 nodes.start_processes(run_dir, bench_args, control_args, control_argv)
             if not plan.single_process:
@@ -483,11 +483,10 @@ class Nodes:
 
         cwd, env = child_process()
         for kind, args in (("bench", bench_args), ("control", control_args)):
-            argv = control_argv if kind == "control" and control_argv else _node_argv(kind, args)
-            if argv is control_argv:
+            if kind == "control" and control_argv:
                 with open(run_dir / f"{kind}.out", "w") as out:
-                    self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=out,
-                                                       stderr=subprocess.STDOUT))
+                    self.procs.append(subprocess.Popen(control_argv, cwd=cwd, env=env,
+                                                       stdout=out, stderr=subprocess.STDOUT))
                 self._ready.append(-1)
                 self.imported.append(True)
                 continue
@@ -496,7 +495,7 @@ class Nodes:
             try:
                 with open(run_dir / f"{kind}.out", "w") as out:  # the node's own messages
                     self.procs.append(subprocess.Popen(
-                        argv, cwd=cwd, env=dict(env, **{READY_FD_ENV: str(w)}),
+                        _node_argv(kind, args), cwd=cwd, env=dict(env, **{READY_FD_ENV: str(w)}),
                         stdout=out, stderr=subprocess.STDOUT, pass_fds=(w,)))
             except BaseException:
                 os.close(r)
